@@ -1,0 +1,8 @@
+# Pinhole camera intrinsics (pixels). Principal point in COLMAP's convention:
+# the centre of the top-left pixel is (0.5, 0.5).
+uint32 width
+uint32 height
+float64 fx
+float64 fy
+float64 cx
+float64 cy

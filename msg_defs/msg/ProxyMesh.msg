@@ -1,0 +1,19 @@
+# A coarse proxy of the scene, as a triangle mesh in the `map` frame (local ENU metres).
+uint8 LEVEL_BOX=0
+uint8 LEVEL_COARSE=1
+uint8 LEVEL_INTER=2
+uint8 LEVEL_FINE=3
+
+std_msgs/Header header
+# V*3 row-major vertex positions (metres).
+float32[] vertices
+# F*3 row-major vertex indices.
+uint32[] faces
+# Where the proxy came from (a file path, "preflight", ...).
+string source
+# One of the LEVEL_* constants.
+uint8 level
+# Geodetic origin of the `map` frame (WGS84 degrees, metres above the ellipsoid).
+float64 origin_latitude
+float64 origin_longitude
+float64 origin_altitude

@@ -1,0 +1,1 @@
+"""ROS-free core of the reconstructability-guided drone planner."""
