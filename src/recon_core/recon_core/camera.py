@@ -1,0 +1,119 @@
+"""Pinhole camera model and view sets (positions + optical-frame rotations in ``map``)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from recon_core.frames import matrix_to_quat_xyzw, quat_xyzw_to_matrix
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Pinhole intrinsics in pixels; principal point in COLMAP's convention (the top-left
+    pixel's centre is (0.5, 0.5)), so the image spans [0, width] x [0, height]."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def __post_init__(self):
+        values = (self.width, self.height, self.fx, self.fy, self.cx, self.cy)
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"camera values must be finite, got {values}")
+        if self.width <= 0 or self.height <= 0 or self.fx <= 0 or self.fy <= 0:
+            raise ValueError(f"camera size and focal lengths must be positive, got {values}")
+
+    @classmethod
+    def from_hfov(cls, width: int, height: int, hfov_deg: float) -> "CameraModel":
+        """Square pixels, centred principal point, horizontal field of view in degrees."""
+        f = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+        return cls(width, height, f, f, width / 2.0, height / 2.0)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CameraModel":
+        try:
+            return cls(int(d["width"]), int(d["height"]), float(d["fx"]), float(d["fy"]),
+                       float(d["cx"]), float(d["cy"]))
+        except KeyError as missing:
+            raise ValueError(f"camera is missing field {missing}") from None
+
+    def to_dict(self) -> dict:
+        return {"width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy,
+                "cx": self.cx, "cy": self.cy}
+
+    @property
+    def hfov(self) -> float:
+        """Horizontal field of view (radians)."""
+        return 2.0 * math.atan(self.width / (2.0 * self.fx))
+
+    @property
+    def vfov(self) -> float:
+        """Vertical field of view (radians)."""
+        return 2.0 * math.atan(self.height / (2.0 * self.fy))
+
+    @property
+    def half_diagonal_fov(self) -> float:
+        """Largest angle between the optical axis and a ray through the image (radians)."""
+        return math.atan(math.hypot(self.width / (2.0 * self.fx), self.height / (2.0 * self.fy)))
+
+    def project(self, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Optical-frame points (..., 3) -> pixel coordinates (..., 2) and an in-image mask."""
+        z = points_cam[..., 2]
+        safe_z = np.where(z > 1e-9, z, 1.0)
+        u = self.fx * points_cam[..., 0] / safe_z + self.cx
+        v = self.fy * points_cam[..., 1] / safe_z + self.cy
+        inside = (z > 1e-9) & (u >= 0) & (u <= self.width) & (v >= 0) & (v <= self.height)
+        return np.stack([u, v], axis=-1), inside
+
+    def ground_footprint(self, altitude: float) -> tuple[float, float]:
+        """Nadir image footprint (width, height) in metres at ``altitude`` above flat ground."""
+        return altitude * self.width / self.fx, altitude * self.height / self.fy
+
+
+@dataclass
+class ViewSet:
+    """V camera viewpoints: positions (V, 3) and optical-to-map rotations (V, 3, 3)."""
+
+    positions: np.ndarray
+    rotations: np.ndarray
+    camera: CameraModel
+
+    def __post_init__(self):
+        self.positions = np.asarray(self.positions, dtype=float).reshape(-1, 3)
+        self.rotations = np.asarray(self.rotations, dtype=float).reshape(-1, 3, 3)
+        if len(self.positions) != len(self.rotations):
+            raise ValueError(f"{len(self.positions)} positions but {len(self.rotations)} rotations")
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+    @classmethod
+    def from_quaternions(cls, positions, quats_xyzw, camera: CameraModel) -> "ViewSet":
+        quats = np.asarray(quats_xyzw, dtype=float).reshape(-1, 4)
+        if len(quats) == 0:
+            return cls(np.zeros((0, 3)), np.zeros((0, 3, 3)), camera)
+        norms = np.linalg.norm(quats, axis=1)
+        if np.any(~np.isfinite(norms)) or np.any(np.abs(norms - 1.0) > 1e-3):
+            raise ValueError("orientations must be finite unit quaternions (x, y, z, w)")
+        return cls(positions, quat_xyzw_to_matrix(quats), camera)
+
+    @property
+    def quaternions(self) -> np.ndarray:
+        """(V, 4) quaternions (x, y, z, w) of the optical frames in ``map``."""
+        if len(self) == 0:
+            return np.zeros((0, 4))
+        return matrix_to_quat_xyzw(self.rotations)
+
+    @property
+    def optical_axes(self) -> np.ndarray:
+        """(V, 3) unit viewing directions in ``map``."""
+        return self.rotations[:, :, 2]
+
+    def subset(self, index) -> "ViewSet":
+        return ViewSet(self.positions[index], self.rotations[index], self.camera)

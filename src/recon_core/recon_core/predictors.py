@@ -1,0 +1,196 @@
+"""One registry of reconstructability predictors, and the engine that serves them on a proxy.
+
+A new predictor is one decorated class: ``@register_predictor("name", "what it is")`` with a
+``predict(points, normals, views, visibility) -> values`` method.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import numpy as np
+import trimesh
+
+from recon_core.camera import CameraModel, ViewSet
+from recon_core.errors import PredictionError, PredictionErrorCode
+from recon_core.heuristics import SmithConfig, smith_reconstructability, visible_view_count
+from recon_core.sampling import SamplePoints
+from recon_core.visibility import RayCaster, Visibility, VisibilityConfig, compute_visibility
+
+
+class Predictor(Protocol):
+    def predict(self, points: np.ndarray, normals: np.ndarray, views: ViewSet,
+                visibility: Visibility) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class PredictorEntry:
+    name: str
+    description: str
+    factory: Callable[[], Predictor]
+
+
+PREDICTORS: dict[str, PredictorEntry] = {}
+
+
+def register_predictor(name: str, description: str):
+    def decorate(cls):
+        if name in PREDICTORS:
+            raise ValueError(f"predictor {name!r} registered twice")
+        PREDICTORS[name] = PredictorEntry(name, description, cls)
+        return cls
+    return decorate
+
+
+def make_predictor(name: str) -> Predictor:
+    if name not in PREDICTORS:
+        raise PredictionError(PredictionErrorCode.UNKNOWN_PREDICTOR,
+                              f"unknown predictor {name!r}; available: {sorted(PREDICTORS)}")
+    return PREDICTORS[name].factory()
+
+
+@register_predictor("smith", "Smith et al. 2018 pairwise heuristic (sum over view pairs)")
+class SmithPredictor:
+    def __init__(self, config: SmithConfig | None = None):
+        self.config = config or SmithConfig()
+
+    def predict(self, points, normals, views, visibility):
+        return smith_reconstructability(points, normals, views.positions, visibility, self.config)
+
+
+@register_predictor("visible_count", "number of views that see the point")
+class VisibleCountPredictor:
+    def predict(self, points, normals, views, visibility):
+        return visible_view_count(visibility)
+
+
+@dataclass
+class RequestLimits:
+    """Bounds on one prediction request, so a client cannot exhaust the server."""
+
+    max_points: int = 200_000
+    """Most sample points in one request."""
+    max_views: int = 5_000
+    """Most viewpoints in one request."""
+    max_point_views: int = 200_000_000
+    """Most point x view candidates (the visibility test's work)."""
+    max_range_limit: float = 1_000.0
+    """Largest max_range a request may ask for (metres)."""
+
+
+@dataclass
+class PredictionResult:
+    points: np.ndarray
+    normals: np.ndarray
+    values: np.ndarray
+    visible_views: np.ndarray
+    compute_time_s: float
+
+
+def _as_array(name: str, flat, width: int) -> np.ndarray:
+    array = np.asarray(flat, dtype=np.float64).ravel()
+    if len(array) % width:
+        raise PredictionError(PredictionErrorCode.INVALID_REQUEST,
+                              f"{name} has {len(array)} values, not a multiple of {width}")
+    if not np.all(np.isfinite(array)):
+        raise PredictionError(PredictionErrorCode.INVALID_REQUEST, f"{name} contains NaN or inf")
+    return array.reshape(-1, width)
+
+
+def parse_request(points_flat, normals_flat, view_positions_flat, view_orientations_flat,
+                  camera: dict, max_range: float, limits: RequestLimits
+                  ) -> tuple[np.ndarray | None, np.ndarray | None, ViewSet, float | None]:
+    """Validate flat request arrays; raise PredictionError with the code to answer.
+
+    Returns points and normals (None when both are empty: use the proxy samples), the views,
+    and max_range (None for the server default).
+    """
+    invalid = PredictionErrorCode.INVALID_REQUEST
+    points = _as_array("points", points_flat, 3)
+    normals = _as_array("normals", normals_flat, 3)
+    if len(points) != len(normals):
+        raise PredictionError(invalid, f"{len(points)} points but {len(normals)} normals")
+    if len(points) > limits.max_points:
+        raise PredictionError(PredictionErrorCode.TOO_LARGE,
+                              f"{len(points)} points, over the limit of {limits.max_points}")
+    if len(points):
+        lengths = np.linalg.norm(normals, axis=1)
+        if np.any(lengths < 1e-6):
+            raise PredictionError(invalid, f"{int(np.sum(lengths < 1e-6))} normals are zero")
+        normals = normals / lengths[:, None]
+    positions = _as_array("view_positions", view_positions_flat, 3)
+    quats = _as_array("view_orientations", view_orientations_flat, 4)
+    if len(positions) == 0:
+        raise PredictionError(invalid, "no views given")
+    if len(positions) != len(quats):
+        raise PredictionError(invalid, f"{len(positions)} view positions but {len(quats)} "
+                                       "orientations")
+    if len(positions) > limits.max_views:
+        raise PredictionError(PredictionErrorCode.TOO_LARGE,
+                              f"{len(positions)} views, over the limit of {limits.max_views}")
+    try:
+        camera_model = CameraModel.from_dict(camera)
+        views = ViewSet.from_quaternions(positions, quats, camera_model)
+    except ValueError as error:
+        raise PredictionError(invalid, str(error)) from None
+    if not math.isfinite(max_range) or max_range < 0:
+        raise PredictionError(invalid, f"max_range must be finite and >= 0, got {max_range}")
+    if max_range > limits.max_range_limit:
+        raise PredictionError(invalid, f"max_range {max_range} m over the limit of "
+                                       f"{limits.max_range_limit} m")
+    if not len(points):
+        return None, None, views, (max_range or None)
+    return points, normals, views, (max_range or None)
+
+
+class PredictionEngine:
+    """A proxy (for occlusion and default samples) plus the registered predictors."""
+
+    def __init__(self, mesh: trimesh.Trimesh | None = None, samples: SamplePoints | None = None,
+                 visibility: VisibilityConfig | None = None, limits: RequestLimits | None = None):
+        self.visibility_config = visibility or VisibilityConfig()
+        self.limits = limits or RequestLimits()
+        self._predictors: dict[str, Predictor] = {}
+        self.mesh = None
+        self.caster = None
+        self.samples = None
+        if mesh is not None:
+            self.set_proxy(mesh, samples)
+
+    def set_proxy(self, mesh: trimesh.Trimesh, samples: SamplePoints | None) -> None:
+        self.caster = RayCaster(mesh)
+        self.mesh = mesh
+        self.samples = samples
+
+    def predictor(self, name: str) -> Predictor:
+        if name not in self._predictors:
+            self._predictors[name] = make_predictor(name)
+        return self._predictors[name]
+
+    def predict(self, predictor: str, points: np.ndarray | None, normals: np.ndarray | None,
+                views: ViewSet, max_range: float | None = None) -> PredictionResult:
+        start = time.perf_counter()
+        model = self.predictor(predictor)
+        if self.caster is None:
+            raise PredictionError(PredictionErrorCode.NO_PROXY,
+                                  "no proxy loaded yet (waiting for /proxy/mesh or proxy_path)")
+        if points is None:
+            if self.samples is None or len(self.samples) == 0:
+                raise PredictionError(PredictionErrorCode.INVALID_REQUEST,
+                                      "no points given and the proxy has no sample points")
+            points, normals = self.samples.positions, self.samples.normals
+        if len(points) * len(views) > self.limits.max_point_views:
+            raise PredictionError(PredictionErrorCode.TOO_LARGE,
+                                  f"{len(points)} points x {len(views)} views is over the limit "
+                                  f"of {self.limits.max_point_views}")
+        config = self.visibility_config
+        if max_range is not None:
+            config = VisibilityConfig(max_range, config.occlusion_offset,
+                                      config.front_facing_only, config.pair_batch)
+        visibility = compute_visibility(points, normals, views, self.caster, config)
+        values = np.asarray(model.predict(points, normals, views, visibility), dtype=np.float64)
+        return PredictionResult(points, normals, values, visibility.counts(),
+                                time.perf_counter() - start)

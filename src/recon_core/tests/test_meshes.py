@@ -1,0 +1,96 @@
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from recon_core.meshes import (SceneLoadError, box_proxy_from_footprints, load_cityjson,
+                               load_scene, triangulate_polygon)
+
+
+def test_den_haag_loads_whole(den_haag_path):
+    scene = load_cityjson(den_haag_path)
+    assert scene.building_count == 844
+    assert scene.crs == "EPSG:7415"
+    size = scene.mesh.bounds[1] - scene.mesh.bounds[0]
+    # The model's geographicalExtent is 787 x 672 m in RD New, heights 2.5 .. 37.5 m (NAP).
+    # RD's grid north is a fraction of a degree off true north here, so the ENU box of the
+    # slightly rotated model is a few metres larger.
+    assert size[0] == pytest.approx(787.4, abs=8.0)
+    assert size[1] == pytest.approx(671.8, abs=8.0)
+    assert size[2] == pytest.approx(35.0, abs=1.0)
+    lat, lon, _ = scene.origin
+    assert 52.0 < lat < 52.2 and 4.2 < lon < 4.4  # The Hague
+    # Roofs face up, and with floors left out almost nothing faces down.
+    normals = scene.mesh.face_normals
+    areas = scene.mesh.area_faces
+    assert areas[normals[:, 2] < -0.5].sum() < 0.01 * areas.sum()
+
+
+def test_den_haag_crop(den_haag_path):
+    whole = load_cityjson(den_haag_path)
+    block = load_cityjson(den_haag_path, crop_size=300.0)
+    assert 50 < block.building_count < whole.building_count
+    lo, hi = block.mesh.bounds
+    # Terrain is cut at the box; buildings straddling it are kept whole.
+    assert np.all(hi[:2] - lo[:2] < 340.0) and np.all(hi[:2] - lo[:2] > 290.0)
+    centre = 0.5 * (lo + hi)
+    assert np.all(np.abs(centre[:2]) < 20.0)  # the origin is the crop centre
+    with pytest.raises(SceneLoadError):
+        load_cityjson(den_haag_path, crop=(0, 0, 10, 10))  # far outside the model
+
+
+def test_triangulate_polygon_with_hole_keeps_area_and_orientation():
+    vertices = np.array([[0, 0, 0], [4, 0, 0], [4, 4, 0], [0, 4, 0],
+                         [1, 1, 0], [1, 3, 0], [3, 3, 0], [3, 1, 0]], float)
+    tris = triangulate_polygon(vertices, [[0, 1, 2, 3], [4, 5, 6, 7]])
+    mesh = trimesh.Trimesh(vertices, tris, process=False)
+    assert mesh.area == pytest.approx(16.0 - 4.0)
+    assert np.all(mesh.face_normals[:, 2] > 0.99)  # counter-clockwise outer ring -> up
+
+
+def test_footprints_extrude_to_boxes(tmp_path):
+    features = {"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"height": 12.0},
+         "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [10, 0], [10, 20], [0, 20], [0, 0]]]}},
+        {"type": "Feature", "properties": {"height": 30.0, "base": 2.0},
+         "geometry": {"type": "Polygon", "coordinates": [[[30, 0], [40, 0], [40, 10], [30, 10], [30, 0]]]}},
+    ]}
+    path = tmp_path / "blocks.geojson"
+    path.write_text(json.dumps(features))
+    scene = load_scene(path)
+    assert scene.building_count == 2
+    assert scene.mesh.bounds[1][2] == pytest.approx(32.0)
+    building = scene.mesh.submesh([np.nonzero(scene.face_object == 0)[0]], append=True)
+    assert building.volume == pytest.approx(10 * 20 * 12.0)
+    with pytest.raises(SceneLoadError):
+        box_proxy_from_footprints({"type": "Feature", "properties": {"height": -1},
+                                   "geometry": features["features"][0]["geometry"]})
+
+
+def test_footprints_in_wgs84_with_origin():
+    origin = (52.08, 4.31, 0.0)
+    d = 1e-4  # ~11 m east, ~7 m north... measured in local metres below
+    feature = {"type": "Feature", "properties": {"height": 5.0}, "geometry": {
+        "type": "Polygon", "coordinates": [[[4.31, 52.08], [4.31 + d, 52.08],
+                                            [4.31 + d, 52.08 + d], [4.31, 52.08 + d]]]}}
+    scene = box_proxy_from_footprints(feature, origin=origin, ground_margin=0.0)
+    lo, hi = scene.mesh.bounds
+    assert hi[0] - lo[0] == pytest.approx(6.86, abs=0.05)   # 1e-4 deg of longitude at 52 N
+    assert hi[1] - lo[1] == pytest.approx(11.13, abs=0.05)  # 1e-4 deg of latitude
+
+
+def test_mesh_file_and_errors(tmp_path):
+    box = trimesh.creation.box((4, 4, 4))
+    path = tmp_path / "box.ply"
+    box.export(path)
+    scene = load_scene(path)
+    assert scene.mesh.area == pytest.approx(96.0)
+    with pytest.raises(SceneLoadError, match="not found"):
+        load_scene(tmp_path / "missing.obj")
+    (tmp_path / "bad.json").write_text("{\"type\": \"FeatureCollection\"}")
+    with pytest.raises(SceneLoadError, match="not a CityJSON"):
+        load_scene(tmp_path / "bad.json")
+    (tmp_path / "x.xyz").write_text("1 2 3")
+    with pytest.raises(SceneLoadError, match="unsupported"):
+        load_scene(tmp_path / "x.xyz")

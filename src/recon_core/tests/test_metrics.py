@@ -1,0 +1,26 @@
+import numpy as np
+import pytest
+
+from recon_core.metrics import reconstruction_quality, spearman
+
+
+def test_spearman_ranks_and_nan_handling():
+    x = np.arange(10.0)
+    assert spearman(x, x ** 3) == pytest.approx(1.0)
+    assert spearman(x, -x) == pytest.approx(-1.0)
+    y = x.copy()
+    y[3] = np.nan
+    assert spearman(x, y) == pytest.approx(1.0)
+    assert np.isnan(spearman(x, np.ones(10)))
+
+
+def test_quality_on_shifted_cloud():
+    rng = np.random.default_rng(0)
+    truth = rng.uniform(0, 10, (5000, 3))
+    recon = truth[:2500] + np.array([0.0, 0.0, 0.02])  # half the scene, 2 cm off
+    q = reconstruction_quality(recon, truth, threshold=0.05)
+    assert q.precision == pytest.approx(1.0)
+    assert 0.45 < q.recall < 0.6
+    assert q.accuracy[90] == pytest.approx(0.02, abs=0.005)
+    assert q.completeness[95] > 0.05
+    assert q.f_score == pytest.approx(2 * q.precision * q.recall / (q.precision + q.recall))
