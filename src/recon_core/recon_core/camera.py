@@ -30,13 +30,13 @@ class CameraModel:
             raise ValueError(f"camera size and focal lengths must be positive, got {values}")
 
     @classmethod
-    def from_hfov(cls, width: int, height: int, hfov_deg: float) -> "CameraModel":
+    def from_hfov(cls, width: int, height: int, hfov_deg: float) -> CameraModel:
         """Square pixels, centred principal point, horizontal field of view in degrees."""
         f = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
         return cls(width, height, f, f, width / 2.0, height / 2.0)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "CameraModel":
+    def from_dict(cls, d: dict) -> CameraModel:
         try:
             return cls(int(d["width"]), int(d["height"]), float(d["fx"]), float(d["fy"]),
                        float(d["cx"]), float(d["cy"]))
@@ -94,7 +94,7 @@ class ViewSet:
         return len(self.positions)
 
     @classmethod
-    def from_quaternions(cls, positions, quats_xyzw, camera: CameraModel) -> "ViewSet":
+    def from_quaternions(cls, positions, quats_xyzw, camera: CameraModel) -> ViewSet:
         quats = np.asarray(quats_xyzw, dtype=float).reshape(-1, 4)
         if len(quats) == 0:
             return cls(np.zeros((0, 3)), np.zeros((0, 3, 3)), camera)
@@ -115,5 +115,5 @@ class ViewSet:
         """(V, 3) unit viewing directions in ``map``."""
         return self.rotations[:, :, 2]
 
-    def subset(self, index) -> "ViewSet":
+    def subset(self, index) -> ViewSet:
         return ViewSet(self.positions[index], self.rotations[index], self.camera)

@@ -55,47 +55,8 @@ class RayCaster:
             dists=np.array(distances, dtype=np.float32), query="OCCLUDED")
         return np.asarray(result) != -1
 
-
-@dataclass
-class VisibilityConfig:
-    """How visibility is decided."""
-
-    max_range: float = 120.0
-    """A view farther than this from a point (metres) does not see it."""
-    occlusion_offset: float = 0.05
-    """Occlusion rays start this far (metres) along the point's normal, so the surface the
-    point lies on does not hide it from its own views."""
-    front_facing_only: bool = True
-    """A view behind the point's surface (normal . (view - point) <= 0) cannot see it."""
-    pair_batch: int = 2_000_000
-    """Point-view candidates tested per batch: bounds memory on large scenes."""
-
-
-class RayCaster:
-    """An Embree scene of one mesh, built once and queried many times.
-
-    Coordinates are shifted to the mesh's minimum corner before the float32 conversion
-    Embree needs, which keeps centimetre precision on city-sized scenes.
-    """
-
-    def __init__(self, mesh: trimesh.Trimesh):
-        vertices = np.asarray(mesh.vertices, dtype=np.float64)
-        self.shift = vertices.min(axis=0)
-        self.scene = rtcore_scene.EmbreeScene()
-        self._mesh_handle = TriangleMesh(  # the scene holds only a weak reference
-            scene=self.scene, vertices=(vertices - self.shift).astype(np.float32),
-            indices=np.asarray(mesh.faces, dtype=np.int32))
-
-    def occluded(self, origins: np.ndarray, directions: np.ndarray,
-                 distances: np.ndarray) -> np.ndarray:
-        """True where a ray hits the mesh before ``distances`` (directions are unit vectors)."""
-        result = self.scene.run(
-            (np.asarray(origins, np.float64) - self.shift).astype(np.float32),
-            np.ascontiguousarray(directions, dtype=np.float32),
-            dists=np.array(distances, dtype=np.float32), query="OCCLUDED")
-        return np.asarray(result) != -1
-
-    def first_hit(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def first_hit(self, origins: np.ndarray,
+                  directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(face id or -1, distance or inf) of the first hit along each ray."""
         out = self.scene.run(
             (np.asarray(origins, np.float64) - self.shift).astype(np.float32),
@@ -131,7 +92,7 @@ class Visibility:
 
     @classmethod
     def from_pairs(cls, point_index, view_index, num_points: int, num_views: int,
-                   rays_cast: int = 0) -> "Visibility":
+                   rays_cast: int = 0) -> Visibility:
         point_index = np.asarray(point_index, dtype=np.int64)
         view_index = np.asarray(view_index, dtype=np.int64)
         order = np.lexsort((view_index, point_index))
@@ -144,18 +105,25 @@ def candidate_pairs(points: np.ndarray, normals: np.ndarray, views: ViewSet,
                     view_slice: slice, config: VisibilityConfig):
     """Point-view pairs of one block of views that pass the image, range and facing tests.
 
+    Works in float32 on a (views, points) block with batched matrix products; the image test
+    compares x and y with the frustum's slopes instead of dividing by depth.
     Returns (point index, view index, ray origins, unit directions, distances to the view).
     """
     positions = views.positions[view_slice]
-    rotations = views.rotations[view_slice]
-    diff = points[:, None, :] - positions[None, :, :]          # view -> point, (N, B, 3)
-    in_camera = np.einsum("nbk,bkj->nbj", diff, rotations)     # optical-frame coordinates
-    _, in_image = views.camera.project(in_camera)
-    distance = np.linalg.norm(diff, axis=2)
-    mask = in_image & (distance <= config.max_range) & (distance > 1e-6)
+    camera = views.camera
+    rel = (points[None, :, :] - positions[:, None, :]).astype(np.float32)   # view -> point
+    in_camera = np.matmul(rel, views.rotations[view_slice].astype(np.float32))  # R^T (x - v)
+    x, y, z = in_camera[..., 0], in_camera[..., 1], in_camera[..., 2]
+    mask = z > 1e-6
+    mask &= x >= (-camera.cx / camera.fx) * z
+    mask &= x <= ((camera.width - camera.cx) / camera.fx) * z
+    mask &= y >= (-camera.cy / camera.fy) * z
+    mask &= y <= ((camera.height - camera.cy) / camera.fy) * z
+    mask &= np.einsum("bnk,bnk->bn", in_camera, in_camera) <= config.max_range ** 2
     if config.front_facing_only:
-        mask &= np.einsum("nbk,nk->nb", -diff, normals) > 0
-    point_idx, block_idx = np.nonzero(mask)
+        facing = positions @ normals.T - np.einsum("nk,nk->n", normals, points)[None, :]
+        mask &= facing > 0
+    block_idx, point_idx = np.nonzero(mask)
     origins = points[point_idx] + config.occlusion_offset * normals[point_idx]
     to_view = positions[block_idx] - origins
     ray_length = np.linalg.norm(to_view, axis=1)

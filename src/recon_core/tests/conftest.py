@@ -4,7 +4,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[3]
-DEN_HAAG = Path(os.environ.get("RECON_SHARED", REPO.parent / "shared")) / "data" / "DenHaag_01.city.json.zip"
+SHARED = Path(os.environ.get("RECON_SHARED", REPO.parent / "shared"))
+DEN_HAAG = SHARED / "data" / "DenHaag_01.city.json.zip"
 
 
 @pytest.fixture(scope="session")

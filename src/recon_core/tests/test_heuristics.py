@@ -11,7 +11,10 @@ UP = np.array([[0.0, 0.0, 1.0]])
 POINT = np.zeros((1, 3))
 
 
-def smith_pair(alpha, d1, d2, cos1, cos2, c=SmithConfig()):
+DEFAULTS = SmithConfig()
+
+
+def smith_pair(alpha, d1, d2, cos1, cos2, c=DEFAULTS):
     """The formula of DESIGN.md written out for one pair with the math module."""
     w1 = 1 / (1 + math.exp(-c.k1 * (alpha - c.alpha1)))
     w2 = 1 - min(max(d1, d2) / c.dmax, 1)

@@ -4,8 +4,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from recon_core.meshes import (SceneLoadError, box_proxy_from_footprints, load_cityjson,
-                               load_scene, triangulate_polygon)
+from recon_core.meshes import (
+    SceneLoadError,
+    box_proxy_from_footprints,
+    load_cityjson,
+    load_scene,
+    triangulate_polygon,
+)
 
 
 def test_den_haag_loads_whole(den_haag_path):

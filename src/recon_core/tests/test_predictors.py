@@ -2,9 +2,15 @@ import numpy as np
 import pytest
 from helpers import ground_plane, views_on_arc
 
-from recon_core.errors import PredictionError, PredictionErrorCode as Code
-from recon_core.predictors import (PREDICTORS, PredictionEngine, RequestLimits, parse_request,
-                                   register_predictor)
+from recon_core.errors import PredictionError
+from recon_core.errors import PredictionErrorCode as Code
+from recon_core.predictors import (
+    PREDICTORS,
+    PredictionEngine,
+    RequestLimits,
+    parse_request,
+    register_predictor,
+)
 from recon_core.sampling import sample_surface
 
 CAMERA = {"width": 800, "height": 600, "fx": 700.0, "fy": 700.0, "cx": 400.0, "cy": 300.0}

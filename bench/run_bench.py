@@ -1,0 +1,117 @@
+"""Benchmarks of the geometry core; writes bench/results.json (quoted in the README).
+
+    make bench            # or: .venv/bin/python bench/run_bench.py
+
+Scene: the bundled Den Haag model cropped to a 300 m block. Views: a nadir + 4-oblique grid.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from recon_core.camera import CameraModel, ViewSet
+from recon_core.frames import gimbal_to_optical
+from recon_core.heuristics import smith_reconstructability
+from recon_core.meshes import load_scene
+from recon_core.sampling import sample_surface
+from recon_core.visibility import RayCaster, VisibilityConfig, candidate_pairs, compute_visibility
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("RECON_SHARED", REPO.parent / "shared"))
+DEN_HAAG = SHARED / "data" / "DenHaag_01.city.json.zip"
+
+
+def grid_views(spacing: float, altitude: float, extent: float, camera: CameraModel) -> ViewSet:
+    positions, rotations = [], []
+    coords = np.arange(-extent, extent + 1e-6, spacing)
+    for x in coords:
+        for y in coords:
+            for heading, pitch in ((0, -90), (0, -45), (90, -45), (180, -45), (270, -45)):
+                positions.append([x, y, altitude])
+                rotations.append(gimbal_to_optical(heading, pitch))
+    return ViewSet(np.array(positions), np.array(rotations), camera)
+
+
+def best_of(fn, repeats: int = 3) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def machine() -> dict:
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "numpy": np.__version__, "platform": platform.platform()}
+
+
+def main() -> None:
+    scene = load_scene(DEN_HAAG, crop_size=300.0)
+    camera = CameraModel.from_hfov(800, 600, 70.0)
+    caster = RayCaster(scene.mesh)
+    config = VisibilityConfig(max_range=120.0)
+    results = {"machine": machine(),
+               "scene": f"Den Haag, 300 m block, {len(scene.mesh.faces)} faces"}
+
+    # 1. Visibility: our batched pipeline vs raw embreex on exactly the same occlusion rays.
+    samples = sample_surface(scene.mesh, 2.0, seed=0)
+    views = grid_views(30.0, 60.0, 150.0, camera)
+    visibility = compute_visibility(samples.positions, samples.normals, views, caster, config)
+    ours = best_of(lambda: compute_visibility(samples.positions, samples.normals, views, caster,
+                                              config))
+    _, _, origins, directions, lengths = candidate_pairs(
+        samples.positions, samples.normals, views, slice(0, len(views)), config)
+    origins32 = (origins - caster.shift).astype(np.float32)
+    directions32 = directions.astype(np.float32)
+    raw = best_of(lambda: caster.scene.run(origins32, directions32,
+                                           dists=lengths.astype(np.float32), query="OCCLUDED"))
+    occlusion_only = best_of(lambda: caster.occluded(origins, directions, lengths))
+    results["visibility"] = {
+        "points": len(samples), "views": len(views), "rays": int(visibility.rays_cast),
+        "visible_pairs": int(len(visibility.view_index)),
+        "pipeline_s": ours, "pipeline_rays_per_s": visibility.rays_cast / ours,
+        "occlusion_wrapper_rays_per_s": len(lengths) / occlusion_only,
+        "raw_embreex_s": raw, "raw_embreex_rays_per_s": len(lengths) / raw,
+        "note": "pipeline = frustum/range/facing tests + occlusion rays + CSR assembly; "
+                "raw = embreex EmbreeScene.run(OCCLUDED) on the same pre-converted rays",
+    }
+
+    # 2. Smith heuristic at 20k points x 200 views.
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(samples), 20_000, replace=False)
+    views200 = grid_views(30.0, 60.0, 90.0, camera)
+    views200 = views200.subset(rng.choice(len(views200), 200, replace=False))
+    points, normals = samples.positions[pick], samples.normals[pick]
+    vis200 = compute_visibility(points, normals, views200, caster, config)
+    smith_s = best_of(
+        lambda: smith_reconstructability(points, normals, views200.positions, vis200))
+    counts = vis200.counts()
+    pairs = int(np.sum(counts * (counts - 1) // 2))
+    results["smith"] = {"points": 20_000, "views": 200,
+                        "mean_views_per_point": float(counts.mean()),
+                        "view_pairs": pairs, "seconds": smith_s,
+                        "points_per_s": 20_000 / smith_s, "pairs_per_s": pairs / smith_s}
+
+    out = REPO / "bench" / "results.json"
+    out.write_text(json.dumps(results, indent=2))
+    print(json.dumps(results, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

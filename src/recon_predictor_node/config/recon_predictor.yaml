@@ -1,0 +1,18 @@
+/recon_predictor:
+  ros__parameters:
+    # Proxy to load at start-up (mesh, CityJSON or GeoJSON); empty = wait for /proxy/mesh.
+    proxy_path: ""
+    # Keep a square block of this side (m) around the model centre; 0 = whole model.
+    crop_size: 0.0
+    # Spacing (m) of the proxy's own sample points, used when a request sends no points.
+    sample_spacing: 2.0
+    sample_seed: 0
+    # Default visibility range (m) when a request sends max_range = 0.
+    max_range: 120.0
+    # Occlusion rays start this far (m) along the normal.
+    occlusion_offset: 0.05
+    # Request limits: larger requests are answered with TOO_LARGE.
+    max_points: 200000
+    max_views: 5000
+    max_point_views: 200000000
+    max_range_limit: 1000.0

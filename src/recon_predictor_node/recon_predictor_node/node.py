@@ -1,0 +1,143 @@
+"""recon_predictor: serves ~/predict (PredictReconstructability) on the current proxy.
+
+The proxy comes from the latched /proxy/mesh topic (and its samples from /proxy/samples), or
+from the ``proxy_path`` parameter at start-up. Every request is validated by the core and
+answered with an error code; the node never dies on a request.
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+from recon_core.errors import PredictionError, PredictionErrorCode
+from recon_core.meshes import SceneLoadError, load_scene
+from recon_core.msgconv import camera_to_dict, float32_field, mesh_from_msg, read_flat, uint32_field
+from recon_core.predictors import PREDICTORS, PredictionEngine, RequestLimits, parse_request
+from recon_core.sampling import SamplePoints as CoreSamples
+from recon_core.sampling import sample_surface
+from recon_core.visibility import VisibilityConfig
+from recon_interfaces.msg import ProxyMesh, ReconstructabilityMap, SamplePoints
+from recon_interfaces.srv import PredictReconstructability
+
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+class ReconPredictorNode(Node):
+    def __init__(self):
+        super().__init__("recon_predictor")
+        p = self.declare_parameter
+        self.proxy_path = p("proxy_path", "").value
+        self.crop_size = p("crop_size", 0.0).value
+        self.sample_spacing = p("sample_spacing", 2.0).value
+        self.sample_seed = p("sample_seed", 0).value
+        limits = RequestLimits(
+            max_points=p("max_points", RequestLimits.max_points).value,
+            max_views=p("max_views", RequestLimits.max_views).value,
+            max_point_views=p("max_point_views", RequestLimits.max_point_views).value,
+            max_range_limit=p("max_range_limit", RequestLimits.max_range_limit).value)
+        visibility = VisibilityConfig(max_range=p("max_range", 120.0).value,
+                                      occlusion_offset=p("occlusion_offset", 0.05).value)
+        self.engine = PredictionEngine(visibility=visibility, limits=limits)
+
+        self.map_publisher = self.create_publisher(ReconstructabilityMap, "~/reconstructability",
+                                                   LATCHED)
+        self.create_subscription(ProxyMesh, "/proxy/mesh", self._on_proxy, LATCHED)
+        self.create_subscription(SamplePoints, "/proxy/samples", self._on_samples, LATCHED)
+        self.create_service(PredictReconstructability, "~/predict", self._on_predict)
+        if self.proxy_path:
+            self._load_proxy_file()
+        self.get_logger().info(f"serving ~/predict with predictors {sorted(PREDICTORS)}")
+
+    def _load_proxy_file(self):
+        try:
+            scene = load_scene(self.proxy_path, crop_size=self.crop_size or None)
+        except SceneLoadError as error:
+            self.get_logger().error(f"proxy_path: {error}; waiting for /proxy/mesh instead")
+            return
+        self._set_proxy(scene.mesh, f"file {self.proxy_path}")
+
+    def _set_proxy(self, mesh, source: str, samples: CoreSamples | None = None):
+        if samples is None:
+            samples = sample_surface(mesh, self.sample_spacing, seed=self.sample_seed)
+        self.engine.set_proxy(mesh, samples)
+        self.get_logger().info(f"proxy from {source}: {len(mesh.faces)} faces, "
+                               f"{len(samples)} sample points")
+
+    def _on_proxy(self, msg: ProxyMesh):
+        try:
+            mesh = mesh_from_msg(msg)
+        except ValueError as error:
+            self.get_logger().error(f"ignoring /proxy/mesh: {error}")
+            return
+        self._set_proxy(mesh, f"/proxy/mesh ({msg.source or 'unnamed'})")
+
+    def _on_samples(self, msg: SamplePoints):
+        positions, normals = read_flat(msg.positions, 3), read_flat(msg.normals, 3)
+        if self.engine.mesh is None or positions.shape != normals.shape:
+            self.get_logger().warn("ignoring /proxy/samples: no proxy yet or size mismatch")
+            return
+        self.engine.samples = CoreSamples(positions, normals, face_index=None)
+        self.get_logger().info(f"{len(positions)} sample points from /proxy/samples")
+
+    def _on_predict(self, request, response):
+        started = time.perf_counter()
+        try:
+            points, normals, views, max_range = parse_request(
+                request.points, request.normals, request.view_positions,
+                request.view_orientations, camera_to_dict(request.camera), request.max_range,
+                self.engine.limits)
+            if request.use_images:
+                raise PredictionError(PredictionErrorCode.MODEL_UNAVAILABLE,
+                                      f"predictor {request.predictor!r} has no image-aware "
+                                      "model; send use_images=false")
+            result = self.engine.predict(request.predictor, points, normals, views, max_range)
+        except PredictionError as error:
+            response.error_code, response.message = int(error.code), error.message
+            self.get_logger().warn(f"rejected request: {error.message}")
+            return response
+        except Exception as error:  # the node must answer, whatever went wrong inside
+            self.get_logger().error(f"prediction failed: {traceback.format_exc()}")
+            response.error_code = PredictReconstructability.Response.INTERNAL_ERROR
+            response.message = f"internal error: {error}"
+            return response
+        response.error_code = PredictReconstructability.Response.OK
+        response.message = (f"{len(result.values)} points, {len(views)} views, "
+                            f"{request.predictor}")
+        response.points = float32_field(result.points)
+        response.reconstructability = float32_field(result.values)
+        response.visible_views = uint32_field(result.visible_views)
+        response.compute_time_s = time.perf_counter() - started
+        self._publish_map(result, request.predictor)
+        return response
+
+    def _publish_map(self, result, predictor: str):
+        msg = ReconstructabilityMap()
+        msg.header.frame_id = "map"
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.points = float32_field(result.points)
+        msg.values = float32_field(result.values)
+        msg.predictor = predictor
+        self.map_publisher.publish(msg)
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = ReconPredictorNode()
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

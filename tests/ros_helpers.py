@@ -1,0 +1,52 @@
+"""Helpers for cross-process tests: node processes, waiting with useful failure output."""
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("RECON_SHARED", REPO.parent / "shared"))
+DEN_HAAG = SHARED / "data" / "DenHaag_01.city.json.zip"
+
+
+class NodeProcess:
+    """A node started as its own process, its log kept for failure messages."""
+
+    def __init__(self, module: str, log_path: Path, params: dict | None = None):
+        args = [sys.executable, "-m", module, "--ros-args"]
+        for name, value in (params or {}).items():
+            args += ["-p", f"{name}:={value}"]
+        self.log_path = log_path
+        self.log = open(log_path, "w")
+        self.process = subprocess.Popen(args, stdout=self.log, stderr=subprocess.STDOUT)
+
+    def output(self) -> str:
+        self.log.flush()
+        return self.log_path.read_text()
+
+    def stop(self, timeout: float = 10.0) -> int:
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        self.log.close()
+        return self.process.returncode
+
+
+def wait_for(predicate, timeout: float, what: str, process: NodeProcess | None = None):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        if process is not None and process.process.poll() is not None:
+            pytest.fail(f"{what}: process exited early:\n{process.output()}")
+        time.sleep(0.1)
+    pytest.fail(f"timed out after {timeout} s waiting for {what}"
+                + (f"\n{process.output()}" if process else ""))

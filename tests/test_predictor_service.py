@@ -1,0 +1,117 @@
+"""recon_predictor as a separate process, called over real DDS from this one."""
+
+import math
+
+import numpy as np
+import pytest
+from ros_helpers import DEN_HAAG, NodeProcess, wait_for
+
+from recon_core.camera import CameraModel, ViewSet
+from recon_core.frames import gimbal_to_optical
+from recon_core.msgconv import fill_camera, float32_field
+
+CAMERA = CameraModel.from_hfov(800, 600, 70.0)
+
+
+@pytest.fixture(scope="module")
+def predictor(ros_context, tmp_path_factory):
+    import rclpy
+
+    from recon_interfaces.srv import PredictReconstructability
+
+    log = tmp_path_factory.mktemp("predictor") / "recon_predictor.log"
+    server = NodeProcess("recon_predictor_node.node", log, {
+        "proxy_path": str(DEN_HAAG), "crop_size": 120.0, "sample_spacing": 4.0,
+        "max_points": 5000, "max_views": 200})
+    node = rclpy.create_node("predictor_test_client")
+    client = node.create_client(PredictReconstructability, "/recon_predictor/predict")
+    wait_for(lambda: client.wait_for_service(timeout_sec=0.2), 60.0, "the predict service",
+             server)
+    wait_for(lambda: "sample points" in server.output(), 60.0, "the proxy to load", server)
+
+    def call(**fields):
+        request = PredictReconstructability.Request()
+        request.predictor = fields.pop("predictor", "smith")
+        fill_camera(request.camera, fields.pop("camera", CAMERA))
+        for name, value in fields.items():
+            scalar = name in ("use_images", "max_range")
+            setattr(request, name, value if scalar else float32_field(value))
+        future = client.call_async(request)
+        rclpy.spin_until_future_complete(node, future, timeout_sec=60.0)
+        assert future.done(), "no answer within 60 s"
+        return future.result()
+
+    yield call, PredictReconstructability.Response, server
+    node.destroy_node()
+    assert server.stop() == 0 or server.process.returncode in (-15,), server.output()
+
+
+def oblique_views():
+    positions, rotations = [], []
+    for x in (-40.0, 0.0, 40.0):
+        for y in (-40.0, 0.0, 40.0):
+            for heading, pitch in ((0, -90), (0, -45), (90, -45), (180, -45), (270, -45)):
+                positions.append([x, y, 70.0])
+                rotations.append(gimbal_to_optical(heading, pitch))
+    views = ViewSet(np.array(positions), np.array(rotations), CAMERA)
+    return views.positions, views.quaternions
+
+
+def test_proxy_samples_smith_and_visible_count(predictor):
+    call, Response, _ = predictor
+    positions, quats = oblique_views()
+    smith = call(predictor="smith", view_positions=positions, view_orientations=quats)
+    assert smith.error_code == Response.OK, smith.message
+    count = call(predictor="visible_count", view_positions=positions, view_orientations=quats)
+    assert count.error_code == Response.OK, count.message
+    values = np.asarray(smith.reconstructability)
+    views_seen = np.asarray(count.visible_views)
+    assert len(values) == len(views_seen) == len(smith.points) // 3 > 100
+    np.testing.assert_array_equal(np.asarray(count.reconstructability), views_seen)
+    assert (views_seen > 0).mean() > 0.5 and values.max() > 0
+    assert np.all(values[views_seen < 2] == 0)  # no pair, no reconstructability
+    assert smith.compute_time_s > 0
+
+
+def test_explicit_points_and_max_range(predictor):
+    call, Response, _ = predictor
+    positions, quats = oblique_views()
+    points = [[0.0, 0.0, 200.0], [5.0, 5.0, 300.0]]  # in the air, seen by the nadir views
+    result = call(predictor="visible_count", points=points, normals=[[0, 0, 1], [0, 0, 1]],
+                  view_positions=positions, view_orientations=quats, max_range=1000.0)
+    assert result.error_code == Response.OK, result.message
+    assert len(result.reconstructability) == 2
+    near = call(predictor="visible_count", points=points, normals=[[0, 0, 1], [0, 0, 1]],
+                view_positions=positions, view_orientations=quats, max_range=50.0)
+    assert list(near.visible_views) == [0, 0]
+
+
+@pytest.mark.parametrize("fields, code_name", [
+    (dict(predictor="nope"), "UNKNOWN_PREDICTOR"),
+    (dict(points=[1.0, 2.0]), "INVALID_REQUEST"),
+    (dict(points=[[0, 0, 0]], normals=[[0, 0, 0]]), "INVALID_REQUEST"),
+    (dict(points=[[0, 0, math.nan]], normals=[[0, 0, 1]]), "INVALID_REQUEST"),
+    (dict(view_positions=[], view_orientations=[]), "INVALID_REQUEST"),
+    (dict(max_range=-5.0), "INVALID_REQUEST"),
+    (dict(camera="zero focal"), "INVALID_REQUEST"),
+    (dict(points=np.zeros((6000, 3)), normals=np.tile([0, 0, 1.0], (6000, 1))), "TOO_LARGE"),
+    (dict(use_images=True), "MODEL_UNAVAILABLE"),
+])
+def test_bad_requests_answered_with_codes(predictor, fields, code_name):
+    call, Response, server = predictor
+    positions, quats = oblique_views()
+    request = dict(view_positions=positions, view_orientations=quats) | fields
+    if request.get("camera") == "zero focal":
+        request["camera"] = type("Cam", (), dict(width=800, height=600, fx=0.0, fy=0.0,
+                                                 cx=400.0, cy=300.0))()
+    result = call(**request)
+    assert result.error_code == getattr(Response, code_name), result.message
+    assert result.message
+    assert server.process.poll() is None  # still serving
+
+
+def test_error_codes_match_the_core():
+    from recon_core.errors import PredictionErrorCode
+    from recon_interfaces.srv import PredictReconstructability
+    for code in PredictionErrorCode:
+        assert getattr(PredictReconstructability.Response, code.name) == code.value
