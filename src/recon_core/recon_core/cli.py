@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recon_core.errors import PredictionError
+from recon_core.errors import PlanningError, PredictionError
 from recon_core.meshes import SceneLoadError, load_scene
 from recon_core.predictors import PREDICTORS, PredictionEngine
 from recon_core.sampling import sample_surface
@@ -70,6 +70,52 @@ def cmd_predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def _xyz_arg(text: str) -> tuple[float, float, float]:
+    parts = [float(v) for v in text.split(",")]
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError("expected x,y,z")
+    return tuple(parts)
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from recon_core.camera import CameraModel
+    from recon_core.exports import export_plan
+    from recon_core.planning import PlanningContext, PlanRequest, plan_acquisition
+    from recon_core.planning.constraints import FlightConstraints
+    from recon_core.planning.oblique import ObliqueGridConfig
+    from recon_core.planning.tour import TourConfig
+
+    scene = load_scene(args.proxy, crop=args.crop, crop_size=args.crop_size)
+    camera = CameraModel.from_hfov(args.image_width, args.image_height, args.hfov)
+    request = PlanRequest(
+        camera=camera, planner=args.planner, predictor=args.predictor,
+        constraints=FlightConstraints(args.min_altitude, args.max_altitude, args.min_distance,
+                                      args.max_images, args.max_flight_time, args.speed),
+        grid=ObliqueGridConfig(args.altitude, args.front_overlap, args.side_overlap, args.pitch),
+        home=np.asarray(args.home), tour=TourConfig(time_limit_s=args.tour_time))
+    samples = sample_surface(scene.mesh, args.spacing, seed=args.seed)
+    context = PlanningContext(scene.mesh, samples)
+    result = plan_acquisition(context, request)
+    engine = PredictionEngine(scene.mesh, samples)
+    scores = engine.predict(args.predictor, None, None, result.views).values
+    stats = {"planner": args.planner, "predictor": args.predictor, "views": len(result.views),
+             "proposed": result.proposed, "dropped_unsafe": result.dropped_unsafe,
+             "path_length_m": result.path_length_m, "flight_time_s": result.flight_time_s,
+             "planning_time_s": result.planning_time_s,
+             "mean_reconstructability": float(scores.mean()),
+             "p10_reconstructability": float(np.percentile(scores, 10))}
+    written = export_plan(args.out, result.views, result.path, scene.origin, args.speed,
+                          args.firmware, scene.mesh, f"{args.planner} plan, {len(result.views)} views",
+                          scores, samples.positions, stats=stats)
+    (args.out / "summary.json").write_text(json.dumps(stats, indent=2), encoding="utf-8")
+    print(f"{args.planner}: {len(result.views)} views, {result.path_length_m:.0f} m, "
+          f"~{result.flight_time_s / 60:.1f} min, mean {args.predictor} "
+          f"{stats['mean_reconstructability']:.2f} -> {args.out}")
+    for name, path in written.items():
+        print(f"  {name:6s} {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="recon", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -89,6 +135,37 @@ def build_parser() -> argparse.ArgumentParser:
                          help="views farther than this (m) do not see a point")
     predict.add_argument("--out", required=True, type=Path, help="output JSON")
     predict.set_defaults(run=cmd_predict)
+
+    plan = commands.add_parser("plan", help="plan an acquisition in-process and export it")
+    add_scene_arguments(plan)
+    from recon_core.planning import PLANNERS
+    plan.add_argument("--planner", default="oblique", choices=sorted(PLANNERS))
+    plan.add_argument("--predictor", default="smith", choices=sorted(PREDICTORS),
+                      help="scores the plan (and guides planners that use one)")
+    plan.add_argument("--altitude", type=float, default=60.0, help="grid flight altitude (m)")
+    plan.add_argument("--front-overlap", type=float, default=0.8)
+    plan.add_argument("--side-overlap", type=float, default=0.7)
+    plan.add_argument("--pitch", type=float, default=45.0,
+                      help="oblique pitch below the horizon (deg)")
+    plan.add_argument("--min-altitude", type=float, default=20.0)
+    plan.add_argument("--max-altitude", type=float, default=120.0)
+    plan.add_argument("--min-distance", type=float, default=8.0,
+                      help="minimum distance from viewpoints to the proxy (m)")
+    plan.add_argument("--max-images", type=int, default=0, help="0 = no limit")
+    plan.add_argument("--max-flight-time", type=float, default=0.0, help="seconds; 0 = no limit")
+    plan.add_argument("--speed", type=float, default=8.0, help="cruise speed (m/s)")
+    plan.add_argument("--home", type=_xyz_arg, default=(0.0, 0.0, 0.0),
+                      help="take-off and landing point x,y,z in map metres")
+    plan.add_argument("--image-width", type=int, default=800)
+    plan.add_argument("--image-height", type=int, default=600)
+    plan.add_argument("--hfov", type=float, default=70.0, help="horizontal field of view (deg)")
+    plan.add_argument("--spacing", type=float, default=2.0,
+                      help="proxy sample spacing for scoring (m)")
+    plan.add_argument("--seed", type=int, default=0)
+    plan.add_argument("--tour-time", type=float, default=2.0, help="tour solver time limit (s)")
+    plan.add_argument("--firmware", choices=["px4", "ardupilot", "generic"], default="px4")
+    plan.add_argument("--out", required=True, type=Path, help="output directory")
+    plan.set_defaults(run=cmd_plan)
     return parser
 
 
@@ -96,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except (SceneLoadError, PredictionError, ValueError, OSError) as error:
+    except (SceneLoadError, PredictionError, PlanningError, ValueError, OSError) as error:
         print(f"recon {args.command}: error: {error}", file=sys.stderr)
         return 2
 

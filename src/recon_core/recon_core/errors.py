@@ -24,3 +24,25 @@ class PredictionError(Exception):
         super().__init__(message)
         self.code = code
         self.message = message
+
+
+class PlanningErrorCode(IntEnum):
+    """Mirrors recon_interfaces/action/PlanAcquisition result constants."""
+
+    OK = 0
+    INVALID_REQUEST = 1
+    NO_PROXY = 2
+    UNKNOWN_PLANNER = 3
+    PREDICTOR_FAILED = 4
+    NO_FEASIBLE_PLAN = 5
+    CANCELED = 6
+    INTERNAL_ERROR = 255
+
+
+class PlanningError(Exception):
+    """A plan that cannot be produced, with the result code to report."""
+
+    def __init__(self, code: PlanningErrorCode, message: str):
+        super().__init__(message)
+        self.code = code
+        self.message = message

@@ -1,0 +1,165 @@
+"""Plan exports for the drone-mapping ecosystem: QGC .plan, KML, COLMAP text model, CSV, PNG."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from xml.sax.saxutils import escape
+
+import numpy as np
+import trimesh
+
+from recon_core.camera import ViewSet
+from recon_core.frames import enu_to_geodetic, optical_to_gimbal, pose_to_colmap
+from recon_core.mission import RawMissionItem
+
+QGC_FIRMWARE = {"px4": 12, "ardupilot": 3, "generic": 0}
+MAV_TYPE_QUADROTOR = 2
+
+
+def write_qgc_plan(path: Path, items: list[RawMissionItem], home_lla: tuple[float, float, float],
+                   cruise_speed: float, firmware: str = "px4") -> None:
+    """QGroundControl plan file (format version 1, mission version 2) of raw MAVLink items."""
+    simple_items = [{
+        "type": "SimpleItem", "autoContinue": bool(item.autocontinue), "command": item.command,
+        "doJumpId": item.seq + 1, "frame": item.frame,
+        "params": [item.param1, item.param2, item.param3, item.param4,
+                   item.x / 1e7, item.y / 1e7, item.z],
+    } for item in items]
+    plan = {
+        "fileType": "Plan", "version": 1, "groundStation": "QGroundControl",
+        "mission": {"version": 2, "firmwareType": QGC_FIRMWARE[firmware],
+                    "vehicleType": MAV_TYPE_QUADROTOR, "cruiseSpeed": cruise_speed,
+                    "hoverSpeed": cruise_speed, "globalPlanAltitudeMode": 1,
+                    "plannedHomePosition": list(home_lla), "items": simple_items},
+        "geoFence": {"circles": [], "polygons": [], "version": 2},
+        "rallyPoints": {"points": [], "version": 2},
+    }
+    Path(path).write_text(json.dumps(plan, indent=1), encoding="utf-8")
+
+
+def write_kml(path: Path, path_enu: np.ndarray, views: ViewSet,
+              origin: tuple[float, float, float], name: str = "acquisition") -> None:
+    """Flight path and photo points; altitudes absolute (origin altitude + map z)."""
+    line = enu_to_geodetic(path_enu, origin).reshape(-1, 3)
+    photos = enu_to_geodetic(views.positions, origin).reshape(-1, 3)
+    heading, pitch = (np.atleast_1d(a) for a in optical_to_gimbal(views.rotations))
+    coordinates = " ".join(f"{lon:.8f},{lat:.8f},{alt:.2f}" for lat, lon, alt in line)
+    marks = "\n".join(
+        f"<Placemark><name>{i}</name><description>heading {h:.1f} deg, pitch {p:.1f} deg"
+        f"</description><styleUrl>#photo</styleUrl><Point><altitudeMode>absolute</altitudeMode>"
+        f"<coordinates>{lon:.8f},{lat:.8f},{alt:.2f}</coordinates></Point></Placemark>"
+        for i, ((lat, lon, alt), h, p) in enumerate(zip(photos, heading, pitch)))
+    Path(path).write_text(f"""<?xml version="1.0" encoding="UTF-8"?>
+<kml xmlns="http://www.opengis.net/kml/2.2"><Document><name>{escape(name)}</name>
+<Style id="path"><LineStyle><color>ff00a5ff</color><width>2</width></LineStyle></Style>
+<Style id="photo"><IconStyle><scale>0.5</scale></IconStyle></Style>
+<Placemark><name>flight path</name><styleUrl>#path</styleUrl><LineString><altitudeMode>absolute</altitudeMode>
+<coordinates>{coordinates}</coordinates></LineString></Placemark>
+<Folder><name>photos</name>
+{marks}
+</Folder></Document></kml>
+""", encoding="utf-8")
+
+
+def write_colmap_model(directory: Path, views: ViewSet) -> None:
+    """COLMAP text model of the planned cameras (cameras.txt, images.txt, empty points3D.txt),
+    ready for COLMAP's point_triangulator with known poses once images exist."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    cam = views.camera
+    (directory / "cameras.txt").write_text(
+        "# Camera list with one line of data per camera:\n"
+        "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
+        f"1 PINHOLE {cam.width} {cam.height} {cam.fx:.6f} {cam.fy:.6f} {cam.cx:.6f} {cam.cy:.6f}\n")
+    lines = ["# Image list with two lines of data per image:",
+             "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
+             "#   POINTS2D[] as (X, Y, POINT3D_ID)"]
+    for i, (rotation, position) in enumerate(zip(views.rotations, views.positions)):
+        qvec, tvec = pose_to_colmap(rotation, position)
+        lines.append(f"{i + 1} " + " ".join(f"{v:.9f}" for v in qvec) + " "
+                     + " ".join(f"{v:.6f}" for v in tvec) + f" 1 view_{i:05d}.jpg")
+        lines.append("")
+    (directory / "images.txt").write_text("\n".join(lines) + "\n")
+    (directory / "points3D.txt").write_text("# 3D point list (empty: cameras only)\n")
+
+
+def write_csv(path: Path, views: ViewSet, origin: tuple[float, float, float]) -> None:
+    lla = enu_to_geodetic(views.positions, origin).reshape(-1, 3)
+    heading, pitch = (np.atleast_1d(a) for a in optical_to_gimbal(views.rotations))
+    with open(path, "w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["index", "x_m", "y_m", "z_m", "latitude_deg", "longitude_deg",
+                         "altitude_m", "heading_deg", "gimbal_pitch_deg"])
+        for i, (p, g, h, t) in enumerate(zip(views.positions, lla, heading, pitch)):
+            writer.writerow([i, *np.round(p, 3), f"{g[0]:.8f}", f"{g[1]:.8f}", f"{g[2]:.2f}",
+                             f"{h:.2f}", f"{t:.2f}"])
+
+
+def plot_plan(path: Path, mesh: trimesh.Trimesh, path_enu: np.ndarray, views: ViewSet,
+              title: str, values: np.ndarray | None = None,
+              points: np.ndarray | None = None) -> None:
+    """Top view of the proxy (grey by height), the flight path and its photo stations; with
+    ``values`` the proxy sample points are coloured by predicted reconstructability."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PolyCollection
+
+    fig, ax = plt.subplots(figsize=(9, 8), dpi=110)
+    tris = mesh.triangles[:, :, :2]
+    heights = mesh.triangles_center[:, 2]
+    upward = mesh.face_normals[:, 2] > 0.2
+    order = np.argsort(heights[upward])
+    ax.add_collection(PolyCollection(tris[upward][order], array=heights[upward][order],
+                                     cmap="Greys", edgecolors="none", alpha=0.8))
+    if values is not None and points is not None:
+        scatter = ax.scatter(points[:, 0], points[:, 1], c=values, s=1.5, cmap="viridis",
+                             vmin=0, vmax=np.percentile(values, 95) if len(values) else 1)
+        fig.colorbar(scatter, ax=ax, shrink=0.7, label="predicted reconstructability")
+    ax.plot(path_enu[:, 0], path_enu[:, 1], "-", color="tab:orange", lw=0.8, label="flight path")
+    ax.plot(views.positions[:, 0], views.positions[:, 1], ".", color="tab:red", ms=2,
+            label=f"{len(views)} viewpoints")
+    ax.plot(path_enu[0, 0], path_enu[0, 1], "k^", ms=8, label="home")
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    ax.set_xlabel("East (m)")
+    ax.set_ylabel("North (m)")
+    ax.set_title(title)
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def export_plan(directory: Path, views: ViewSet, path_enu: np.ndarray,
+                origin: tuple[float, float, float], speed_m_s: float, firmware: str = "px4",
+                mesh: trimesh.Trimesh | None = None, title: str = "acquisition plan",
+                values: np.ndarray | None = None, points: np.ndarray | None = None,
+                **plan_extra) -> dict[str, Path]:
+    """Write every export of a plan into ``directory``; returns what was written."""
+    from recon_core.mission import viewpoints_to_waypoints, waypoints_to_raw_items
+    from recon_core.views_io import save_views
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    home = np.asarray(path_enu[0], dtype=float)
+    home_lla = tuple(float(v) for v in enu_to_geodetic(home, origin))
+    waypoints = viewpoints_to_waypoints(views, origin, home_altitude=float(home[2]),
+                                        speed_m_s=speed_m_s)
+    written = {
+        "plan": directory / "plan.json", "qgc": directory / "mission.plan",
+        "kml": directory / "path.kml", "colmap": directory / "colmap",
+        "csv": directory / "viewpoints.csv",
+    }
+    save_views(written["plan"], views, origin=list(origin), home=home.tolist(), **plan_extra)
+    write_qgc_plan(written["qgc"], waypoints_to_raw_items(waypoints), home_lla, speed_m_s, firmware)
+    write_kml(written["kml"], path_enu, views, origin, title)
+    write_colmap_model(written["colmap"], views)
+    write_csv(written["csv"], views, origin)
+    if mesh is not None:
+        written["png"] = directory / "plan.png"
+        plot_plan(written["png"], mesh, path_enu, views, title, values, points)
+    return written

@@ -1,0 +1,104 @@
+"""Flight constraints and the safety checks every planner and the mission bridge share."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+from shapely import contains_xy
+from shapely.geometry import Polygon
+
+from recon_core.visibility import RayCaster
+
+
+@dataclass
+class FlightConstraints:
+    """What a plan must respect. Altitudes are metres above the map origin."""
+
+    min_altitude: float = 20.0
+    """Lowest allowed viewpoint (m above the map origin)."""
+    max_altitude: float = 120.0
+    """Highest allowed viewpoint (m); 120 m is the EU/US open-category ceiling above ground."""
+    min_distance_to_proxy: float = 8.0
+    """Minimum clearance between a viewpoint and the proxy surface (m)."""
+    max_images: int = 0
+    """Most viewpoints in the plan; 0 = no limit."""
+    max_flight_time_s: float = 0.0
+    """Longest estimated flight (s) at ``speed``; 0 = no limit."""
+    speed: float = 8.0
+    """Cruise speed used for flight-time estimates (m/s)."""
+    geofence: list[tuple[float, float]] = field(default_factory=list)
+    """Polygon (x, y) in map metres the plan must stay inside; empty = no fence."""
+
+
+@dataclass
+class SafetyReport:
+    """Per-viewpoint verdicts; ``ok`` is their conjunction."""
+
+    in_altitude_band: np.ndarray
+    clearance_m: np.ndarray
+    inside_proxy: np.ndarray
+    in_geofence: np.ndarray
+    constraints: FlightConstraints
+
+    @property
+    def ok(self) -> np.ndarray:
+        return (self.in_altitude_band & ~self.inside_proxy & self.in_geofence
+                & (self.clearance_m >= self.constraints.min_distance_to_proxy))
+
+    def reasons(self, index: int) -> list[str]:
+        """Human-readable reasons why viewpoint ``index`` is unsafe."""
+        c, out = self.constraints, []
+        if not self.in_altitude_band[index]:
+            out.append(f"outside the altitude band [{c.min_altitude}, {c.max_altitude}] m")
+        if self.inside_proxy[index]:
+            out.append("inside the proxy (a building or under the ground)")
+        elif self.clearance_m[index] < c.min_distance_to_proxy:
+            out.append(f"{self.clearance_m[index]:.1f} m from the proxy, under the minimum "
+                       f"{c.min_distance_to_proxy} m")
+        if not self.in_geofence[index]:
+            out.append("outside the geofence")
+        return out
+
+
+class SafetyChecker:
+    """Clearance, inside-the-proxy, altitude-band and geofence tests against one proxy."""
+
+    def __init__(self, mesh: trimesh.Trimesh, caster: RayCaster | None = None):
+        self.mesh = mesh
+        self.caster = caster or RayCaster(mesh)
+        self._proximity = trimesh.proximity.ProximityQuery(mesh)
+
+    def clearance(self, positions: np.ndarray) -> np.ndarray:
+        """Distance (m) from each position to the nearest point of the proxy surface."""
+        positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+        if len(positions) == 0:
+            return np.zeros(0)
+        return self._proximity.on_surface(positions)[1]
+
+    def inside(self, positions: np.ndarray) -> np.ndarray:
+        """True where a position is enclosed: the first surface straight above it is seen from
+        its back (under a roof) or the first surface below is hit from behind (under ground)."""
+        positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+        if len(positions) == 0:
+            return np.zeros(0, dtype=bool)
+        normals = self.mesh.face_normals
+        enclosed = np.zeros(len(positions), dtype=bool)
+        for direction in ([0.0, 0.0, 1.0], [0.0, 0.0, -1.0]):
+            face, _ = self.caster.first_hit(positions, np.tile(direction, (len(positions), 1)))
+            hit = face >= 0
+            enclosed[hit] |= normals[face[hit]] @ np.asarray(direction) > 0
+        return enclosed
+
+    def check(self, positions: np.ndarray, constraints: FlightConstraints) -> SafetyReport:
+        positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+        z = positions[:, 2]
+        band = (z >= constraints.min_altitude) & (z <= constraints.max_altitude)
+        if constraints.geofence:
+            fence = Polygon(constraints.geofence)
+            in_fence = contains_xy(fence, positions[:, 0], positions[:, 1])
+        else:
+            in_fence = np.ones(len(positions), dtype=bool)
+        return SafetyReport(band, self.clearance(positions), self.inside(positions), in_fence,
+                            constraints)

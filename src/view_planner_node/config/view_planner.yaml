@@ -1,0 +1,22 @@
+/view_planner:
+  ros__parameters:
+    # Service that scores plans (PredictReconstructability).
+    predictor_service: /recon_predictor/predict
+    predict_timeout_s: 60.0
+    # Camera used when a goal leaves its camera empty.
+    image_width: 800
+    image_height: 600
+    hfov_deg: 70.0
+    # Defaults for goal fields left at 0 (metres, m/s, degrees).
+    min_altitude: 20.0
+    max_altitude: 120.0
+    min_distance_to_proxy: 8.0
+    speed: 8.0
+    flight_altitude: 60.0
+    front_overlap: 0.8
+    side_overlap: 0.7
+    oblique_pitch_deg: 45.0
+    # Tour solver time (s); keeps cancel latency under a second.
+    tour_time_limit_s: 0.8
+    # Geofence polygon as flat x0, y0, x1, y1, ... in map metres; fewer than 3 points = none.
+    geofence: [0.0]

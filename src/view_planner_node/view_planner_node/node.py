@@ -1,0 +1,252 @@
+"""view_planner: action server ~/plan (PlanAcquisition) on the latched /proxy/mesh.
+
+Planning runs in the core (recon_core.planning); this node converts the goal, reports
+feedback, honours cancel, asks the predictor service to score the plan (asynchronously, in a
+reentrant callback group so the executor can deliver the answer), and publishes the result
+as latched ~/path (nav_msgs/Path) and ~/viewpoints (ViewpointArray).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import traceback
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from recon_interfaces.action import PlanAcquisition
+from recon_interfaces.msg import ProxyMesh, ViewpointArray
+from recon_interfaces.srv import PredictReconstructability
+
+from recon_core.camera import CameraModel
+from recon_core.errors import PlanningError, PlanningErrorCode
+from recon_core.msgconv import (camera_to_dict, fill_camera, fill_viewpoints, float32_field,
+                                mesh_from_msg)
+from recon_core.planning import PlanningContext, PlanRequest, Progress, plan_acquisition
+from recon_core.planning.constraints import FlightConstraints
+from recon_core.planning.oblique import ObliqueGridConfig
+from recon_core.planning.tour import TourConfig
+
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+Result = PlanAcquisition.Result
+
+
+def _or_default(value, default):
+    """Goal fields use 0 for 'the server default'."""
+    return value if value else default
+
+
+class ViewPlannerNode(Node):
+    def __init__(self):
+        super().__init__("view_planner")
+        p = self.declare_parameter
+        self.predictor_service = p("predictor_service", "/recon_predictor/predict").value
+        self.predict_timeout_s = p("predict_timeout_s", 60.0).value
+        self.default_camera = CameraModel.from_hfov(p("image_width", 800).value,
+                                                    p("image_height", 600).value,
+                                                    p("hfov_deg", 70.0).value)
+        self.defaults = FlightConstraints(
+            min_altitude=p("min_altitude", 20.0).value, max_altitude=p("max_altitude", 120.0).value,
+            min_distance_to_proxy=p("min_distance_to_proxy", 8.0).value,
+            speed=p("speed", 8.0).value)
+        self.grid_defaults = ObliqueGridConfig(
+            flight_altitude=p("flight_altitude", 60.0).value,
+            front_overlap=p("front_overlap", 0.8).value, side_overlap=p("side_overlap", 0.7).value,
+            oblique_pitch_deg=p("oblique_pitch_deg", 45.0).value)
+        self.tour = TourConfig(time_limit_s=p("tour_time_limit_s", 0.8).value)
+        self.geofence = _polygon_param(p("geofence", [0.0]).value)
+
+        self.group = ReentrantCallbackGroup()
+        self.planning_context: PlanningContext | None = None
+        self.planning_lock = threading.Lock()
+        self.create_subscription(ProxyMesh, "/proxy/mesh", self._on_proxy, LATCHED,
+                                 callback_group=self.group)
+        self.predict_client = self.create_client(PredictReconstructability,
+                                                 self.predictor_service, callback_group=self.group)
+        self.path_pub = self.create_publisher(Path, "~/path", LATCHED)
+        self.views_pub = self.create_publisher(ViewpointArray, "~/viewpoints", LATCHED)
+        self.server = ActionServer(self, PlanAcquisition, "~/plan", self._execute,
+                                   goal_callback=self._on_goal,
+                                   cancel_callback=lambda _: CancelResponse.ACCEPT,
+                                   callback_group=self.group)
+        self.get_logger().info("action ~/plan ready; waiting for /proxy/mesh")
+
+    def _on_proxy(self, msg: ProxyMesh):
+        try:
+            mesh = mesh_from_msg(msg)
+        except ValueError as error:
+            self.get_logger().error(f"ignoring /proxy/mesh: {error}")
+            return
+        context = PlanningContext(mesh)
+        with self.planning_lock:
+            self.planning_context = context
+        self.get_logger().info(f"proxy received: {len(mesh.faces)} faces")
+
+    def _on_goal(self, goal):
+        return GoalResponse.ACCEPT
+
+    def request_from_goal(self, goal) -> PlanRequest:
+        camera = self.default_camera
+        if goal.camera.width:
+            try:
+                camera = CameraModel.from_dict(camera_to_dict(goal.camera))
+            except ValueError as error:
+                raise PlanningError(PlanningErrorCode.INVALID_REQUEST, f"camera: {error}") from None
+        d, g = self.defaults, self.grid_defaults
+        values = [goal.min_altitude, goal.max_altitude, goal.min_distance_to_proxy,
+                  goal.max_flight_time_s, goal.front_overlap, goal.side_overlap,
+                  goal.flight_altitude, goal.oblique_pitch_deg, goal.speed,
+                  goal.home.x, goal.home.y, goal.home.z]
+        if not np.all(np.isfinite(values)):
+            raise PlanningError(PlanningErrorCode.INVALID_REQUEST, "goal contains NaN or inf")
+        constraints = FlightConstraints(
+            min_altitude=_or_default(goal.min_altitude, d.min_altitude),
+            max_altitude=_or_default(goal.max_altitude, d.max_altitude),
+            min_distance_to_proxy=_or_default(goal.min_distance_to_proxy, d.min_distance_to_proxy),
+            max_images=goal.max_images, max_flight_time_s=goal.max_flight_time_s,
+            speed=_or_default(goal.speed, d.speed), geofence=self.geofence)
+        grid = ObliqueGridConfig(
+            flight_altitude=_or_default(goal.flight_altitude, g.flight_altitude),
+            front_overlap=_or_default(goal.front_overlap, g.front_overlap),
+            side_overlap=_or_default(goal.side_overlap, g.side_overlap),
+            oblique_pitch_deg=_or_default(goal.oblique_pitch_deg, g.oblique_pitch_deg))
+        return PlanRequest(camera=camera, planner=goal.planner or "oblique",
+                           predictor=goal.predictor or "smith", constraints=constraints,
+                           grid=grid, home=np.array([goal.home.x, goal.home.y, goal.home.z]),
+                           tour=self.tour)
+
+    def _execute(self, goal_handle):
+        started = time.perf_counter()
+        result = Result()
+        feedback = PlanAcquisition.Feedback()
+
+        def report(iteration, num_views, mean=0.0, p10=0.0):
+            feedback.iteration, feedback.num_views = int(iteration), int(num_views)
+            feedback.mean_reconstructability, feedback.p10_reconstructability = mean, p10
+            goal_handle.publish_feedback(feedback)
+
+        def canceled():
+            return goal_handle.is_cancel_requested
+
+        try:
+            with self.planning_lock:
+                context = self.planning_context
+            if context is None:
+                raise PlanningError(PlanningErrorCode.NO_PROXY, "no proxy received on /proxy/mesh")
+            request = self.request_from_goal(goal_handle.request)
+            plan = plan_acquisition(context, request, Progress(report, canceled))
+            scores = self._score(plan.views, request.predictor, canceled)
+            report(1, len(plan.views), float(scores.mean()), float(np.percentile(scores, 10)))
+        except PlanningError as error:
+            result.error_code, result.message = int(error.code), error.message
+            result.planning_time_s = time.perf_counter() - started
+            if error.code == PlanningErrorCode.CANCELED:
+                goal_handle.canceled()
+            else:
+                self.get_logger().warn(f"planning failed: {error.message}")
+                goal_handle.abort()
+            return result
+        except Exception as error:  # answer the goal whatever went wrong inside
+            self.get_logger().error(f"planning crashed: {traceback.format_exc()}")
+            result.error_code, result.message = Result.INTERNAL_ERROR, f"internal error: {error}"
+            goal_handle.abort()
+            return result
+
+        header_stamp = self.get_clock().now().to_msg()
+        fill_viewpoints(result.viewpoints, plan.views)
+        result.viewpoints.header.frame_id = "map"
+        result.viewpoints.header.stamp = header_stamp
+        result.path = self.path_message(plan, header_stamp)
+        result.error_code = Result.OK
+        result.message = (f"{len(plan.views)} views ({plan.dropped_unsafe} unsafe dropped of "
+                          f"{plan.proposed}), {plan.path_length_m:.0f} m")
+        result.planning_time_s = time.perf_counter() - started
+        result.path_length_m, result.flight_time_s = plan.path_length_m, plan.flight_time_s
+        result.mean_reconstructability = float(scores.mean())
+        result.p10_reconstructability = float(np.percentile(scores, 10))
+        self.views_pub.publish(result.viewpoints)
+        self.path_pub.publish(result.path)
+        goal_handle.succeed()
+        self.get_logger().info(f"plan: {result.message}, mean {request.predictor} "
+                               f"{result.mean_reconstructability:.2f}")
+        return result
+
+    def _score(self, views, predictor: str, canceled) -> np.ndarray:
+        """Predicted reconstructability of the proxy samples for the plan, from the service."""
+        if not self.predict_client.wait_for_service(timeout_sec=5.0):
+            raise PlanningError(PlanningErrorCode.PREDICTOR_FAILED,
+                                f"predictor service {self.predictor_service} is not available")
+        request = PredictReconstructability.Request()
+        request.predictor = predictor
+        request.view_positions = float32_field(views.positions)
+        request.view_orientations = float32_field(views.quaternions)
+        fill_camera(request.camera, views.camera)
+        future = self.predict_client.call_async(request)
+        deadline = time.monotonic() + self.predict_timeout_s
+        while not future.done():
+            if canceled():
+                future.cancel()
+                raise PlanningError(PlanningErrorCode.CANCELED, "planning canceled")
+            if time.monotonic() > deadline:
+                future.cancel()
+                raise PlanningError(PlanningErrorCode.PREDICTOR_FAILED,
+                                    f"no answer from {self.predictor_service} within "
+                                    f"{self.predict_timeout_s} s")
+            time.sleep(0.02)
+        answer = future.result()
+        if answer.error_code != PredictReconstructability.Response.OK:
+            raise PlanningError(PlanningErrorCode.PREDICTOR_FAILED,
+                                f"predictor answered {answer.error_code}: {answer.message}")
+        return np.asarray(answer.reconstructability, dtype=np.float64)
+
+    def path_message(self, plan, stamp) -> Path:
+        path = Path()
+        path.header.frame_id, path.header.stamp = "map", stamp
+        quats = plan.views.quaternions
+        for i, position in enumerate(plan.path):
+            pose = PoseStamped()
+            pose.header = path.header
+            pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = (
+                float(v) for v in position)
+            q = quats[i - 1] if 0 < i <= len(quats) else (0.0, 0.0, 0.0, 1.0)
+            (pose.pose.orientation.x, pose.pose.orientation.y, pose.pose.orientation.z,
+             pose.pose.orientation.w) = (float(v) for v in q)
+            path.poses.append(pose)
+        return path
+
+
+def _polygon_param(flat: list[float]) -> list[tuple[float, float]]:
+    """A flat [x0, y0, x1, y1, ...] parameter -> polygon; fewer than 3 vertices = no fence."""
+    values = [float(v) for v in flat]
+    if len(values) < 6:
+        return []
+    if len(values) % 2:
+        raise ValueError("geofence needs an even number of values (x, y pairs)")
+    return list(zip(values[0::2], values[1::2]))
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = ViewPlannerNode()
+    executor = MultiThreadedExecutor(num_threads=4)
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()
