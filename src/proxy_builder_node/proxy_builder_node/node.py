@@ -12,7 +12,6 @@ from geometry_msgs.msg import Point
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from recon_interfaces.msg import ProxyMesh, SamplePoints
 from std_msgs.msg import ColorRGBA
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
@@ -20,6 +19,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from recon_core.meshes import SceneLoadError
 from recon_core.msgconv import fill_mesh, float32_field
 from recon_core.proxy import LEVELS, Proxy, proxy_from_file
+from recon_interfaces.msg import ProxyMesh, SamplePoints
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)

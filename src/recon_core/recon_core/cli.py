@@ -116,6 +116,18 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_graph(args: argparse.Namespace) -> int:
+    from recon_core.graph_launcher import read_graph_config, run_graph
+
+    return run_graph(read_graph_config(args.config, args.domain_id, args.log_dir))
+
+
+def cmd_vehicle_sim(args: argparse.Namespace) -> int:
+    from recon_core import vehicle_sim
+
+    return vehicle_sim.main(args.simulator_args, prog="recon vehicle-sim")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="recon", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -166,11 +178,29 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--firmware", choices=["px4", "ardupilot", "generic"], default="px4")
     plan.add_argument("--out", required=True, type=Path, help="output directory")
     plan.set_defaults(run=cmd_plan)
+
+    graph = commands.add_parser("graph", help="start the node graph as separate processes")
+    graph.add_argument("--config", type=Path, default=Path("config/graph.yaml"),
+                       help="ROS 2 parameters file with a /recon_graph section")
+    graph.add_argument("--domain-id", type=int, default=None,
+                       help="ROS_DOMAIN_ID (overrides the file)")
+    graph.add_argument("--log-dir", type=Path, default=None, help="per-node log directory")
+    graph.set_defaults(run=cmd_graph)
+
+    simulator = commands.add_parser(
+        "vehicle-sim", add_help=False,
+        help="run the simulated MAVLink vehicle (a simulator, not an autopilot); --help for options")
+    simulator.set_defaults(run=cmd_vehicle_sim)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if args.command == "vehicle-sim":
+        args.simulator_args = extra  # the simulator parses its own options
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         return args.run(args)
     except (SceneLoadError, PredictionError, PlanningError, ValueError, OSError) as error:

@@ -15,6 +15,9 @@ from recon_core.frames import enu_to_geodetic, optical_to_gimbal, pose_to_colmap
 from recon_core.mission import RawMissionItem
 
 QGC_FIRMWARE = {"px4": 12, "ardupilot": 3, "generic": 0}
+GLOBAL_FRAMES = {0, 3, 5, 6, 10, 11}
+"""MAV_FRAMEs whose x/y are latitude/longitude * 1e7; QGC files hold degrees for these and the
+raw numbers for the rest (e.g. gimbal flags in a MAV_FRAME_MISSION command)."""
 MAV_TYPE_QUADROTOR = 2
 
 
@@ -25,7 +28,8 @@ def write_qgc_plan(path: Path, items: list[RawMissionItem], home_lla: tuple[floa
         "type": "SimpleItem", "autoContinue": bool(item.autocontinue), "command": item.command,
         "doJumpId": item.seq + 1, "frame": item.frame,
         "params": [item.param1, item.param2, item.param3, item.param4,
-                   item.x / 1e7, item.y / 1e7, item.z],
+                   *((item.x / 1e7, item.y / 1e7) if item.frame in GLOBAL_FRAMES else (item.x, item.y)),
+                   item.z],
     } for item in items]
     plan = {
         "fileType": "Plan", "version": 1, "groundStation": "QGroundControl",

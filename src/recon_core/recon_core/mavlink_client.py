@@ -12,23 +12,24 @@ on this machine, so the client listens with ``udpin://0.0.0.0:14540``.
 from __future__ import annotations
 
 import math
+import socket
 import threading
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from mavsdk import ComponentType, Configuration, Mavsdk
 from mavsdk.exceptions import MavsdkError
 from mavsdk.plugins.action.action import Action, ActionResult
-from mavsdk.plugins.mission.mission import Mission, MissionItem, MissionPlan, MissionResult
+from mavsdk.plugins.mission_raw.mission_raw import MissionItem as MavsdkRawItem
 from mavsdk.plugins.mission_raw.mission_raw import MissionRaw, MissionRawResult
-from mavsdk.plugins.mission_raw.mission_raw import MissionItem as RawMissionItem
 from mavsdk.plugins.telemetry.telemetry import Telemetry
 
-from recon_core.mission_items import MissionWaypoint
+from recon_core.mission import RawMissionItem
 
+UPLOAD_SECONDS_PER_ITEM = 0.05
+"""Time allowed per item on top of the system timeout (loopback takes ~1 ms per item)."""
 OFFLINE_DISCOVERY_TIMEOUT_S = 3.0
-"""The in-process stand-in used for offline plan imports heartbeats at 1 Hz."""
+"""The stand-in autopilot used for offline plan imports heartbeats at 1 Hz."""
 
 
 class MavlinkClientError(RuntimeError):
@@ -47,26 +48,21 @@ class StartError(MavlinkClientError):
     """The vehicle did not arm or did not start the mission."""
 
 
-def waypoint_to_mission_item(waypoint: MissionWaypoint) -> MissionItem:
-    """One MAVSDK mission item per waypoint: the vehicle turns to the camera heading and the
-    gimbal only pitches (its yaw is relative to the vehicle in MAVSDK's gimbal items).
+def to_mavsdk_item(item: RawMissionItem) -> MavsdkRawItem:
+    """recon_core's MISSION_ITEM_INT -> MAVSDK's; ``current`` marks the first item."""
+    return MavsdkRawItem(seq=item.seq, frame=item.frame, command=item.command,
+                         current=int(item.seq == 0), autocontinue=item.autocontinue,
+                         param1=float(item.param1), param2=float(item.param2),
+                         param3=float(item.param3), param4=float(item.param4),
+                         x=int(item.x), y=int(item.y), z=float(item.z), mission_type=0)
 
-    MAVSDK expands it to NAV_WAYPOINT (16, yaw in param4), DO_CHANGE_SPEED (178), gimbal
-    manager items (1001 configure, 1000 pitch/yaw) and IMAGE_START_CAPTURE (2000).
-    """
-    take_photo = MissionItem.CameraAction.TAKE_PHOTO
-    return MissionItem(
-        latitude_deg=waypoint.latitude_deg,
-        longitude_deg=waypoint.longitude_deg,
-        relative_altitude_m=waypoint.relative_altitude_m,
-        speed_m_s=waypoint.speed_m_s,
-        is_fly_through=False,
-        gimbal_pitch_deg=waypoint.gimbal_pitch_deg,
-        gimbal_yaw_deg=0.0,
-        yaw_deg=waypoint.gimbal_yaw_deg,
-        camera_action=take_photo if waypoint.take_photo else MissionItem.CameraAction.NONE,
-        acceptance_radius_m=waypoint.acceptance_radius_m,
-    )
+
+def from_mavsdk_item(item: MavsdkRawItem) -> RawMissionItem:
+    """MAVSDK's MISSION_ITEM_INT -> recon_core's, for comparing what was flown with a plan."""
+    return RawMissionItem(seq=item.seq, frame=item.frame, command=item.command,
+                       param1=item.param1, param2=item.param2, param3=item.param3,
+                       param4=item.param4, x=item.x, y=item.y, z=item.z,
+                       autocontinue=item.autocontinue)
 
 
 class _Waiter:
@@ -105,7 +101,6 @@ class MissionClient:
         self.system_timeout_s = system_timeout_s
         self._mavsdk: Mavsdk | None = None
         self._system = None
-        self._mission: Mission | None = None
         self._mission_raw: MissionRaw | None = None
         self._action: Action | None = None
         self._telemetry: Telemetry | None = None
@@ -133,7 +128,6 @@ class MissionClient:
                             "(is the vehicle or simulator running and sending to this port?)")
         self._mavsdk = mavsdk
         self._system = system
-        self._mission = Mission(system)
         self._mission_raw = MissionRaw(system)
         self._action = Action(system)
         self._telemetry = Telemetry(system)
@@ -143,66 +137,62 @@ class MissionClient:
         if self._mavsdk is not None:
             self._mavsdk.destroy()
         self._mavsdk = self._system = None
-        self._mission = self._mission_raw = self._action = self._telemetry = None
+        self._mission_raw = self._action = self._telemetry = None
 
     def is_connected(self) -> bool:
         """Whether the vehicle's heartbeats still arrive (MAVSDK gives up after a few seconds)."""
         return self._system is not None and self._system.is_connected()
 
-    def upload(self, waypoints: Sequence[MissionWaypoint]) -> None:
-        """Replace the vehicle's mission by one item group per waypoint."""
-        if not waypoints:
-            raise ValueError("a mission needs at least one waypoint")
-        mission = self._require(self._mission, UploadError)
+    def upload(self, items: Sequence[RawMissionItem]) -> None:
+        """Replace the vehicle's mission by these MISSION_ITEM_INTs, exactly as given."""
+        if not items:
+            raise ValueError("a mission needs at least one item")
+        mission_raw = self._require(self._mission_raw, UploadError)
         if not self.is_connected():
             raise UploadError(f"cannot upload the mission: no vehicle connected on {self.endpoint}")
-        plan = MissionPlan([waypoint_to_mission_item(waypoint) for waypoint in waypoints])
-
-        finished = threading.Event()
-        outcome = MissionResult.UNKNOWN
-        last_activity = time.monotonic()
-
-        def on_progress(result, _progress, _user_data) -> None:
-            nonlocal outcome, last_activity
-            last_activity = time.monotonic()
-            if result != MissionResult.NEXT:
-                outcome = result
-                finished.set()
-
-        # A deadline on inactivity rather than on the whole upload: long missions over slow
-        # radios keep going as long as items keep flowing.
-        mission.upload_mission_with_progress_async(plan, on_progress)
-        while not finished.wait(0.1):
-            if time.monotonic() - last_activity > self.system_timeout_s:
-                mission.cancel_mission_upload()
-                raise UploadError(f"mission upload stalled for {self.system_timeout_s:g} s "
-                                  f"({self._link_state()})")
-        if outcome != MissionResult.SUCCESS:
-            raise UploadError(f"mission upload failed: {outcome.name} ({self._link_state()})")
+        # MAVSDK retries lost items itself; the deadline only catches a vehicle that is gone.
+        timeout_s = self.system_timeout_s + UPLOAD_SECONDS_PER_ITEM * len(items)
+        uploaded = _call_async(
+            lambda callback: mission_raw.upload_mission_async([to_mavsdk_item(i) for i in items], callback),
+            timeout_s)
+        if uploaded is None:
+            mission_raw.cancel_mission_upload()
+            raise UploadError(f"mission upload of {len(items)} items got no answer in {timeout_s:g} s "
+                              f"({self._link_state()})")
+        if uploaded[0] != MissionRawResult.SUCCESS:
+            raise UploadError(f"mission upload failed: {uploaded[0].name} ({self._link_state()})")
 
     def start(self, timeout_s: float | None = None) -> None:
         """Arm and switch to mission mode (the vehicle takes off to the first waypoint)."""
         timeout_s = self.system_timeout_s if timeout_s is None else timeout_s
         action = self._require(self._action, StartError)
-        mission = self._require(self._mission, StartError)
+        mission_raw = self._require(self._mission_raw, StartError)
         armed = _call_async(action.arm_async, timeout_s)
         if armed is None or armed[0] != ActionResult.SUCCESS:
             reason = "no answer" if armed is None else armed[0].name
             raise StartError(f"vehicle did not arm: {reason} ({self._link_state()})")
-        started = _call_async(mission.start_mission_async, timeout_s)
-        if started is None or started[0] != MissionResult.SUCCESS:
+        started = _call_async(mission_raw.start_mission_async, timeout_s)
+        if started is None or started[0] != MissionRawResult.SUCCESS:
             reason = "no answer" if started is None else started[0].name
             raise StartError(f"vehicle did not start the mission: {reason} ({self._link_state()})")
 
+    def hold(self, timeout_s: float | None = None) -> bool:
+        """Pause the mission (the vehicle holds position); whether the vehicle confirmed it."""
+        timeout_s = self.system_timeout_s if timeout_s is None else timeout_s
+        if self._mission_raw is None:
+            return False
+        paused = _call_async(self._mission_raw.pause_mission_async, timeout_s)
+        return paused is not None and paused[0] == MissionRawResult.SUCCESS
+
     def progress(self) -> tuple[int, int]:
-        """(waypoints done, waypoints in the mission), as last reported by the vehicle."""
-        progress = self._require(self._mission, LinkError).mission_progress()
-        return progress.current, progress.total
+        """(items done, items in the mission), as last reported by the vehicle."""
+        progress = self._require(self._mission_raw, LinkError).mission_progress()
+        return max(progress.current, 0), progress.total  # -1 until the vehicle reports one
 
     def is_finished(self) -> bool:
         """Whether the vehicle reported the last mission item done."""
         try:
-            return self._require(self._mission, LinkError).is_mission_finished()
+            return self._require(self._mission_raw, LinkError).is_mission_finished()
         except MavsdkError:
             return False  # no mission known yet
 
@@ -214,7 +204,7 @@ class MissionClient:
         values = (fix.latitude_deg, fix.longitude_deg, fix.relative_altitude_m, fix.absolute_altitude_m)
         return values if all(math.isfinite(value) for value in values) else None
 
-    def download_raw(self, timeout_s: float | None = None) -> list[RawMissionItem]:
+    def download(self, timeout_s: float | None = None) -> list[RawMissionItem]:
         """The mission as the vehicle stores it (MISSION_ITEM_INT contents)."""
         timeout_s = self.system_timeout_s if timeout_s is None else timeout_s
         mission_raw = self._require(self._mission_raw, LinkError)
@@ -226,7 +216,7 @@ class MissionClient:
             return []
         if result != MissionRawResult.SUCCESS:
             raise LinkError(f"mission download failed: {result.name} ({self._link_state()})")
-        return items
+        return [from_mavsdk_item(item) for item in items]
 
     def import_qgc_plan(self, path: str | Path) -> list[RawMissionItem]:
         """Mission items of a QGroundControl .plan file, as MAVSDK's own importer reads them.
@@ -251,33 +241,31 @@ class MissionClient:
 
 def _import_plan(mission_raw: MissionRaw, path: str | Path) -> list[RawMissionItem]:
     try:
-        return mission_raw.import_qgroundcontrol_mission(str(path)).mission_items
+        imported = mission_raw.import_qgroundcontrol_mission(str(path)).mission_items
     except MavsdkError as error:
         raise ValueError(f"MAVSDK cannot import {path}: {error.result.name}") from error
+    return [from_mavsdk_item(item) for item in imported]
 
 
 def _import_plan_offline(path: str | Path) -> list[RawMissionItem]:
     """MAVSDK imports plans only through a MissionRaw plugin, which needs a discovered system.
 
-    Without a vehicle, an in-process autopilot stand-in is wired to the importer over raw://
-    connections (bytes handed across in memory, no sockets).
+    Without a vehicle, a bare in-process autopilot stands in for one on a free loopback port.
+    (raw:// connections would avoid the port, but handing bytes across inside MAVSDK's send
+    callbacks deadlocks once both sides answer each other.)
     """
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
     stand_in = Mavsdk(Configuration.create_with_component_type(ComponentType.AUTOPILOT))
     importer = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
-    # Subscribed before the raw:// connections exist, or the first heartbeats are lost.
-    to_importer = stand_in.subscribe_raw_bytes_to_be_sent(importer.pass_received_raw_bytes)
-    to_stand_in = importer.subscribe_raw_bytes_to_be_sent(stand_in.pass_received_raw_bytes)
     try:
-        stand_in.add_any_connection_with_handle("raw://")
-        importer.add_any_connection_with_handle("raw://")
-        stand_in.server_component()
+        importer.add_any_connection_with_handle(f"udpin://127.0.0.1:{port}")
+        stand_in.add_any_connection_with_handle(f"udpout://127.0.0.1:{port}")
         system = importer.first_autopilot(OFFLINE_DISCOVERY_TIMEOUT_S)
         if system is None:
-            raise LinkError("MAVSDK's in-process stand-in for plan import did not come up")
+            raise LinkError(f"MAVSDK's stand-in autopilot for plan import did not answer on port {port}")
         return _import_plan(MissionRaw(system), path)
     finally:
-        # Both directions go before either instance: a late callback into a destroyed one crashes.
-        stand_in.unsubscribe_raw_bytes_to_be_sent(to_importer)
-        importer.unsubscribe_raw_bytes_to_be_sent(to_stand_in)
         importer.destroy()
         stand_in.destroy()

@@ -1,7 +1,8 @@
 """From planned viewpoints to a MAVLink mission, and the checks before one may fly.
 
-One viewpoint becomes three MAVLink mission items (MAV_FRAME_GLOBAL_RELATIVE_ALT for the
-waypoint, MAV_FRAME_MISSION for the commands):
+A mission starts with one MAV_CMD_DO_CHANGE_SPEED (178) item; then every viewpoint becomes
+three MAVLink mission items (MAV_FRAME_GLOBAL_RELATIVE_ALT for the waypoint,
+MAV_FRAME_MISSION for the commands):
 
 * MAV_CMD_NAV_WAYPOINT (16): hold, acceptance radius, yaw = camera heading, lat, lon, alt;
 * MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW (1000): pitch, yaw (earth frame, YAW_LOCK flag);
@@ -13,13 +14,13 @@ is flown is what is exported.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from recon_core.camera import ViewSet
 from recon_core.frames import enu_to_geodetic, optical_to_gimbal
-from recon_core.mission_items import MissionWaypoint
 from recon_core.planning.constraints import FlightConstraints, SafetyChecker
 
 MAV_CMD_NAV_WAYPOINT = 16
@@ -29,6 +30,37 @@ MAV_CMD_IMAGE_START_CAPTURE = 2000
 MAV_FRAME_MISSION = 2
 MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
 GIMBAL_MANAGER_FLAGS_YAW_LOCK = 16
+SPEED_TYPE_GROUND = 1
+PREAMBLE_ITEMS = 1
+"""Items before the first viewpoint: the speed change."""
+ITEMS_PER_VIEWPOINT = 3
+"""Raw items per photo viewpoint: waypoint, gimbal, capture."""
+
+
+def mission_item_count(num_viewpoints: int) -> int:
+    """How many MAVLink items a mission of this many viewpoints has."""
+    return PREAMBLE_ITEMS + ITEMS_PER_VIEWPOINT * num_viewpoints
+
+
+def viewpoints_done(items_done: int, num_viewpoints: int) -> int:
+    """Viewpoints photographed once the vehicle reports ``items_done`` items complete."""
+    return int(min(max(items_done - PREAMBLE_ITEMS, 0) // ITEMS_PER_VIEWPOINT, num_viewpoints))
+
+
+@dataclass(frozen=True)
+class MissionWaypoint:
+    """One viewpoint as the vehicle flies it: a WGS84 position, the gimbal, one photo."""
+
+    latitude_deg: float
+    longitude_deg: float
+    relative_altitude_m: float
+    """Altitude above the home / take-off position (MAVLink's MAV_FRAME_GLOBAL_RELATIVE_ALT)."""
+    speed_m_s: float
+    gimbal_pitch_deg: float
+    """0 = horizontal, -90 = nadir."""
+    gimbal_yaw_deg: float
+    """Camera heading, degrees clockwise from North (the vehicle turns to it)."""
+    acceptance_radius_m: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -60,14 +92,18 @@ def viewpoints_to_waypoints(views: ViewSet, origin: tuple[float, float, float],
     heading, pitch = optical_to_gimbal(views.rotations)
     heading, pitch = np.atleast_1d(heading), np.atleast_1d(pitch)
     return [MissionWaypoint(float(lat), float(lon), float(z - home_altitude), float(speed_m_s),
-                            float(p), float(h), True, float(acceptance_radius_m))
+                            float(p), float(h), float(acceptance_radius_m))
             for (lat, lon, _), z, p, h in zip(lla, views.positions[:, 2], pitch, heading)]
 
 
 def waypoints_to_raw_items(waypoints: list[MissionWaypoint], hold_s: float = 1.0
                            ) -> list[RawMissionItem]:
-    """The MAVLink items of a waypoint list (see the module docstring)."""
-    items: list[RawMissionItem] = []
+    """The MAVLink items of a waypoint list (see the module docstring); the mission flies at
+    the first waypoint's speed."""
+    if not waypoints:
+        raise ValueError("a mission needs at least one waypoint")
+    items = [RawMissionItem(0, MAV_FRAME_MISSION, MAV_CMD_DO_CHANGE_SPEED, SPEED_TYPE_GROUND,
+                            waypoints[0].speed_m_s, -1.0)]
     for wp in waypoints:
         lat, lon = int(round(wp.latitude_deg * 1e7)), int(round(wp.longitude_deg * 1e7))
         items.append(RawMissionItem(len(items), MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_CMD_NAV_WAYPOINT,
@@ -77,9 +113,8 @@ def waypoints_to_raw_items(waypoints: list[MissionWaypoint], hold_s: float = 1.0
                                     MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW, wp.gimbal_pitch_deg,
                                     wp.gimbal_yaw_deg, 0.0, 0.0,
                                     GIMBAL_MANAGER_FLAGS_YAW_LOCK, 0, 0.0))
-        if wp.take_photo:
-            items.append(RawMissionItem(len(items), MAV_FRAME_MISSION, MAV_CMD_IMAGE_START_CAPTURE,
-                                        0.0, 0.0, 1.0, 0.0, 0, 0, 0.0))
+        items.append(RawMissionItem(len(items), MAV_FRAME_MISSION, MAV_CMD_IMAGE_START_CAPTURE,
+                                    0.0, 0.0, 1.0, 0.0, 0, 0, 0.0))
     return items
 
 
@@ -104,7 +139,7 @@ def validate_mission(views: ViewSet, limits: MissionLimits, safety: SafetyChecke
         return ["the mission has no viewpoints"]
     if not np.all(np.isfinite(views.positions)):
         return ["viewpoint positions contain NaN or inf"]
-    items = len(views) * 3
+    items = mission_item_count(len(views))
     if items > limits.max_items:
         problems.append(f"{items} mission items, over the limit of {limits.max_items}")
     legs = np.linalg.norm(np.diff(views.positions, axis=0), axis=1)
@@ -122,3 +157,22 @@ def validate_mission(views: ViewSet, limits: MissionLimits, safety: SafetyChecke
     if bad > 10:
         problems.append(f"... and {bad - 10} more unsafe viewpoints")
     return problems
+
+
+def mission_differences(expected: list[RawMissionItem], actual: list[RawMissionItem],
+                        rel_tol: float = 1e-6) -> list[str]:
+    """How two item lists differ, empty when they are the same mission (params compared at
+    MAVLink's float32 precision, positions exactly): e.g. a plan file against what a vehicle
+    holds."""
+    if len(expected) != len(actual):
+        return [f"{len(expected)} items expected, {len(actual)} found"]
+    differences = []
+    for want, got in zip(expected, actual, strict=True):
+        for name in ("seq", "frame", "command", "x", "y", "autocontinue"):
+            if getattr(want, name) != getattr(got, name):
+                differences.append(f"item {want.seq}: {name} {getattr(want, name)} != {getattr(got, name)}")
+        for name in ("param1", "param2", "param3", "param4", "z"):
+            a, b = float(getattr(want, name)), float(getattr(got, name))
+            if not (math.isclose(a, b, rel_tol=rel_tol, abs_tol=1e-6) or (math.isnan(a) and math.isnan(b))):
+                differences.append(f"item {want.seq}: {name} {a} != {b}")
+    return differences

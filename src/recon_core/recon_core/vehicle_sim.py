@@ -100,6 +100,7 @@ class SimulatedVehicle:
         self._climb_rate_m_s = climb_rate_m_s
         self._takeoff_altitude_m = takeoff_altitude_m
         self._tick_s = 1.0 / rate_hz
+        self._ticks_per_second = max(1, round(rate_hz))
 
         # Callbacks arrive on MAVSDK's thread, the flight loop runs on ours: this lock guards
         # everything below.
@@ -111,6 +112,7 @@ class SimulatedVehicle:
         self._mission_started = False
         self._takeoff_requested = False
         self._speed_m_s = speed_m_s
+        """The current horizontal speed: DO_CHANGE_SPEED changes it until the next upload."""
         self._hold_left_s: float | None = None
         self._gimbal_pitch_deg = 0.0
         self._gimbal_yaw_deg = 0.0
@@ -195,13 +197,6 @@ class SimulatedVehicle:
         with self._lock:
             return self._mission_started and bool(self._items) and self._current >= len(self._items)
 
-    @property
-    def position(self) -> tuple[float, float, float]:
-        """Latitude, longitude (degrees) and altitude relative to home (m) now."""
-        with self._lock:
-            latitude, longitude, altitude = self._geodetic(self._state)
-        return latitude, longitude, altitude - self.home[2]
-
     # --- MAVSDK callbacks (MAVSDK's thread; never call back into MAVSDK from here) -----------
 
     def _on_arm_disarm(self, result, arm_disarm, _user_data) -> None:
@@ -230,6 +225,7 @@ class SimulatedVehicle:
             self._items = list(plan.mission_items)
             self._current = 0
             self._hold_left_s = None
+            self._speed_m_s = self._default_speed_m_s
             self._mission_started = self._mission_mode
 
     def _on_clear_all(self, _mission_type, _user_data) -> None:
@@ -257,7 +253,7 @@ class SimulatedVehicle:
             # MAVSDK calls go outside the lock: the server queues callbacks that take it.
             for _ in range(completed):
                 self._missions.set_current_item_complete()
-            self._publish(snapshot, publish_home=ticks % round(1.0 / self._tick_s) == 0)
+            self._publish(snapshot, publish_home=ticks % self._ticks_per_second == 0)
             ticks += 1
             next_tick += self._tick_s
             self._stop.wait(max(0.0, next_tick - time.monotonic()))
@@ -300,7 +296,8 @@ class SimulatedVehicle:
                     return completed
                 self._hold_left_s = None
             else:
-                self._apply_action(item)
+                # _sim_time_s is already the end of this step.
+                self._apply_action(item, time_s=self._sim_time_s - time_left_s)
             self._current += 1
             completed += 1
         return completed
@@ -347,7 +344,7 @@ class SimulatedVehicle:
         item = self._items[self._current] if self._current < len(self._items) else None
         return item is not None and item.command == MAV_CMD_NAV_WAYPOINT and math.isfinite(item.param4)
 
-    def _apply_action(self, item: MissionItem) -> None:
+    def _apply_action(self, item: MissionItem, time_s: float) -> None:
         if item.command == MAV_CMD_DO_CHANGE_SPEED and item.param2 > 0:
             self._speed_m_s = item.param2
         elif item.command == MAV_CMD_DO_MOUNT_CONTROL:
@@ -356,7 +353,7 @@ class SimulatedVehicle:
             self._set_gimbal(item.param1, item.param2,
                              yaw_is_heading=bool(int(item.x) & GIMBAL_MANAGER_FLAGS_YAW_LOCK))
         elif item.command == MAV_CMD_IMAGE_START_CAPTURE:
-            self._record_photo()
+            self._record_photo(time_s)
 
     def _set_gimbal(self, pitch_deg: float, yaw_deg: float, yaw_is_heading: bool) -> None:
         """NaN leaves an angle unchanged, as in the MAVLink commands."""
@@ -366,7 +363,7 @@ class SimulatedVehicle:
             self._gimbal_yaw_deg = yaw_deg
             self._gimbal_yaw_is_heading = yaw_is_heading
 
-    def _record_photo(self) -> None:
+    def _record_photo(self, time_s: float) -> None:
         latitude, longitude, altitude = self._geodetic(self._state)
         yaw = self._gimbal_yaw_deg if self._gimbal_yaw_is_heading else (
             self._state.heading_deg + self._gimbal_yaw_deg)
@@ -378,7 +375,7 @@ class SimulatedVehicle:
             "absolute_altitude_m": altitude,
             "gimbal_pitch_deg": self._gimbal_pitch_deg,
             "gimbal_yaw_deg": yaw % 360.0,
-            "time_s": self._sim_time_s,
+            "time_s": time_s,
         })
 
     def _geodetic(self, state: _Kinematics) -> tuple[float, float, float]:
@@ -410,9 +407,9 @@ def _parse_home(text: str) -> tuple[float, float, float]:
     return latitude, longitude, altitude
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Run a simulated vehicle until SIGINT/SIGTERM, then write its photo log."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     parser.add_argument("--port", type=int, default=14540,
                         help="UDP port the ground station listens on (udpin://0.0.0.0:PORT)")
     parser.add_argument("--host", default="127.0.0.1", help="host the ground station runs on")

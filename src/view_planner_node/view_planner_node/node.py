@@ -21,18 +21,17 @@ from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from recon_interfaces.action import PlanAcquisition
-from recon_interfaces.msg import ProxyMesh, ViewpointArray
-from recon_interfaces.srv import PredictReconstructability
 
 from recon_core.camera import CameraModel
 from recon_core.errors import PlanningError, PlanningErrorCode
-from recon_core.msgconv import (camera_to_dict, fill_camera, fill_viewpoints, float32_field,
-                                mesh_from_msg)
+from recon_core.msgconv import camera_to_dict, fill_camera, fill_viewpoints, float32_field, mesh_from_msg
 from recon_core.planning import PlanningContext, PlanRequest, Progress, plan_acquisition
-from recon_core.planning.constraints import FlightConstraints
+from recon_core.planning.constraints import FlightConstraints, polygon_from_flat
 from recon_core.planning.oblique import ObliqueGridConfig
 from recon_core.planning.tour import TourConfig
+from recon_interfaces.action import PlanAcquisition
+from recon_interfaces.msg import ProxyMesh, ViewpointArray
+from recon_interfaces.srv import PredictReconstructability
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -62,7 +61,7 @@ class ViewPlannerNode(Node):
             front_overlap=p("front_overlap", 0.8).value, side_overlap=p("side_overlap", 0.7).value,
             oblique_pitch_deg=p("oblique_pitch_deg", 45.0).value)
         self.tour = TourConfig(time_limit_s=p("tour_time_limit_s", 0.8).value)
-        self.geofence = _polygon_param(p("geofence", [0.0]).value)
+        self.geofence = polygon_from_flat(p("geofence", [0.0]).value)
 
         self.group = ReentrantCallbackGroup()
         self.planning_context: PlanningContext | None = None
@@ -221,16 +220,6 @@ class ViewPlannerNode(Node):
              pose.pose.orientation.w) = (float(v) for v in q)
             path.poses.append(pose)
         return path
-
-
-def _polygon_param(flat: list[float]) -> list[tuple[float, float]]:
-    """A flat [x0, y0, x1, y1, ...] parameter -> polygon; fewer than 3 vertices = no fence."""
-    values = [float(v) for v in flat]
-    if len(values) < 6:
-        return []
-    if len(values) % 2:
-        raise ValueError("geofence needs an even number of values (x, y pairs)")
-    return list(zip(values[0::2], values[1::2]))
 
 
 def main(args=None):

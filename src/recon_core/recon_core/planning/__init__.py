@@ -9,8 +9,15 @@ It proposes viewpoints; :func:`plan_acquisition` then applies the safety constra
 image and flight-time limits, and orders the views into a tour.
 """
 
-from recon_core.planning.pipeline import (PLANNERS, PlanningContext, PlanRequest, PlanResult,
-                                          Progress, plan_acquisition, register_planner)
+from recon_core.planning.pipeline import (
+                                          PLANNERS,
+                                          PlanningContext,
+                                          PlanRequest,
+                                          PlanResult,
+                                          Progress,
+                                          plan_acquisition,
+                                          register_planner,
+)
 
 # Importing the planner modules registers them.
 from recon_core.planning import oblique_planner  # noqa: E402,F401  isort: skip

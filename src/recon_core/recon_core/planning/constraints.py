@@ -32,6 +32,17 @@ class FlightConstraints:
     """Polygon (x, y) in map metres the plan must stay inside; empty = no fence."""
 
 
+def polygon_from_flat(flat) -> list[tuple[float, float]]:
+    """A flat [x0, y0, x1, y1, ...] list (a ROS parameter) -> polygon; fewer than 3 vertices
+    means no polygon."""
+    values = [float(v) for v in flat]
+    if len(values) < 6:
+        return []
+    if len(values) % 2:
+        raise ValueError("a polygon needs an even number of values (x, y pairs)")
+    return list(zip(values[0::2], values[1::2]))
+
+
 @dataclass
 class SafetyReport:
     """Per-viewpoint verdicts; ``ok`` is their conjunction."""

@@ -1,0 +1,346 @@
+"""mission_bridge: lifecycle node that validates, uploads and flies missions through MAVSDK.
+
+configure: connect to the vehicle at the ``mavlink_endpoint`` parameter (retries with
+backoff); activate: publish telemetry and accept ~/execute goals; deactivate: stop both;
+cleanup: release the link. A goal's viewpoints are validated (altitude band, geofence,
+distance to the latched /proxy/mesh, item and leg limits) before anything is uploaded, and the
+mission starts only when the goal says ``start``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import NavSatFix, NavSatStatus
+
+from recon_core.exports import export_plan
+from recon_core.frames import geodetic_to_enu
+from recon_core.mavlink_client import LinkError, MavlinkClientError, MissionClient
+from recon_core.mission import (
+    MissionLimits,
+    validate_mission,
+    viewpoints_done,
+    viewpoints_to_waypoints,
+    waypoints_to_raw_items,
+)
+from recon_core.msgconv import mesh_from_msg, viewpoints_from_msg
+from recon_core.planning.constraints import FlightConstraints, SafetyChecker, polygon_from_flat
+from recon_interfaces.action import ExecuteMission
+from recon_interfaces.msg import ProxyMesh
+
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+Result = ExecuteMission.Result
+
+
+class MissionBridgeNode(LifecycleNode):
+    def __init__(self):
+        super().__init__("mission_bridge")
+        p = self.declare_parameter
+        self.endpoint = p("mavlink_endpoint", "udpin://0.0.0.0:14540").value
+        self.connect_timeout_s = p("connect_timeout_s", 10.0).value
+        self.link_retries = p("link_retries", 3).value
+        self.retry_backoff_s = p("retry_backoff_s", 1.0).value
+        self.origin_param = (p("origin_latitude", 0.0).value, p("origin_longitude", 0.0).value,
+                             p("origin_altitude", 0.0).value)
+        self.home = np.asarray(p("home", [0.0, 0.0, 0.0]).value, dtype=float)
+        if self.home.shape != (3,) or not np.all(np.isfinite(self.home)):
+            raise ValueError("home must be [x, y, z] in map metres")
+        self.speed = p("speed", 8.0).value
+        self.constraints = FlightConstraints(
+            min_altitude=p("min_altitude", 20.0).value, max_altitude=p("max_altitude", 120.0).value,
+            min_distance_to_proxy=p("min_distance_to_proxy", 8.0).value,
+            geofence=polygon_from_flat(p("geofence", [0.0]).value))
+        self.limits = MissionLimits(self.constraints, max_items=p("max_items", 2000).value,
+                                    max_leg_m=p("max_leg_m", 500.0).value)
+        self.export_dir = p("export_dir", "").value
+        self.firmware = p("firmware", "px4").value
+        self.telemetry_period_s = 1.0 / max(p("telemetry_rate_hz", 2.0).value, 0.1)
+        self.mission_timeout_s = p("mission_timeout_s", 3600.0).value
+        self.autostart = p("autostart", False).value
+
+        self.group = ReentrantCallbackGroup()
+        self.client: MissionClient | None = None
+        self.client_lock = threading.Lock()
+        self.safety: SafetyChecker | None = None
+        self.proxy_origin: tuple[float, float, float] | None = None
+        self.active = False
+        self.busy = False
+        self.navsat_pub = None
+        self.pose_pub = None
+        self.telemetry_timer = None
+        self.create_subscription(ProxyMesh, "/proxy/mesh", self._on_proxy, LATCHED,
+                                 callback_group=self.group)
+        self.server = ActionServer(self, ExecuteMission, "~/execute", self._execute,
+                                   goal_callback=self._on_goal,
+                                   cancel_callback=lambda _: CancelResponse.ACCEPT,
+                                   callback_group=self.group)
+        if self.autostart:
+            self.create_timer(0.1, self._autostart_once, callback_group=self.group)
+        self.get_logger().info(f"unconfigured; MAVLink endpoint {self.endpoint}")
+
+    # --- lifecycle -----------------------------------------------------------------------
+    def on_configure(self, state: State) -> TransitionCallbackReturn:
+        try:
+            self._connect_with_retries()
+        except LinkError as error:
+            self.get_logger().error(f"configure failed: {error}")
+            return TransitionCallbackReturn.FAILURE
+        self.navsat_pub = self.create_lifecycle_publisher(NavSatFix, "~/navsat", 10)
+        self.pose_pub = self.create_lifecycle_publisher(PoseStamped, "~/pose", 10)
+        self.get_logger().info(f"configured: vehicle found on {self.endpoint}")
+        return super().on_configure(state)
+
+    def on_activate(self, state: State) -> TransitionCallbackReturn:
+        self.telemetry_timer = self.create_timer(self.telemetry_period_s, self._publish_telemetry,
+                                                 callback_group=self.group)
+        self.active = True
+        self.get_logger().info("active: accepting ~/execute goals")
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: State) -> TransitionCallbackReturn:
+        self.active = False
+        if self.telemetry_timer is not None:
+            self.destroy_timer(self.telemetry_timer)
+            self.telemetry_timer = None
+        self.get_logger().info("inactive")
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: State) -> TransitionCallbackReturn:
+        self._release()
+        self.get_logger().info("cleaned up: link released")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: State) -> TransitionCallbackReturn:
+        self.active = False
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _release(self):
+        with self.client_lock:
+            if self.client is not None:
+                self.client.close()
+                self.client = None
+        for publisher in (self.navsat_pub, self.pose_pub):
+            if publisher is not None:
+                self.destroy_lifecycle_publisher(publisher)
+        self.navsat_pub = self.pose_pub = None
+
+    def _autostart_once(self):
+        if getattr(self, "_autostarted", False):
+            return
+        self._autostarted = True
+        if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
+            self.trigger_activate()
+
+    # --- link ----------------------------------------------------------------------------
+    def _connect_with_retries(self) -> None:
+        """Connect, retrying with exponential backoff; raise LinkError after the last try."""
+        delay = self.retry_backoff_s
+        last_error = None
+        for attempt in range(1, self.link_retries + 2):
+            client = MissionClient(self.endpoint, system_timeout_s=self.connect_timeout_s)
+            try:
+                client.connect(self.connect_timeout_s)
+            except LinkError as error:
+                client.close()
+                last_error = error
+                self.get_logger().warn(f"link attempt {attempt} failed: {error}")
+                time.sleep(delay)
+                delay *= 2.0
+                continue
+            with self.client_lock:
+                if self.client is not None:
+                    self.client.close()
+                self.client = client
+            return
+        raise LinkError(f"no vehicle on {self.endpoint} after {self.link_retries + 1} attempts: "
+                        f"{last_error}")
+
+    def _connected_client(self) -> MissionClient:
+        """The client, reconnected first if the vehicle went away and came back."""
+        with self.client_lock:
+            client = self.client
+        if client is not None and client.is_connected():
+            return client
+        self.get_logger().warn("vehicle link lost; reconnecting")
+        self._connect_with_retries()
+        return self.client
+
+    # --- proxy and telemetry --------------------------------------------------------------
+    def _on_proxy(self, msg: ProxyMesh):
+        try:
+            mesh = mesh_from_msg(msg)
+        except ValueError as error:
+            self.get_logger().error(f"ignoring /proxy/mesh: {error}")
+            return
+        self.safety = SafetyChecker(mesh)
+        self.proxy_origin = (msg.origin_latitude, msg.origin_longitude, msg.origin_altitude)
+        self.get_logger().info(f"proxy received for validation: {len(mesh.faces)} faces")
+
+    @property
+    def origin(self) -> tuple[float, float, float] | None:
+        """The map origin: the parameter when set, else the proxy's."""
+        if any(self.origin_param):
+            return self.origin_param
+        return self.proxy_origin
+
+    def _publish_telemetry(self):
+        with self.client_lock:
+            client = self.client
+        if client is None or self.navsat_pub is None or not client.is_connected():
+            return
+        fix = client.position()
+        if fix is None:
+            return
+        lat, lon, _, amsl = fix
+        stamp = self.get_clock().now().to_msg()
+        navsat = NavSatFix(latitude=lat, longitude=lon, altitude=amsl)
+        navsat.header.frame_id, navsat.header.stamp = "gps", stamp
+        navsat.status.status = NavSatStatus.STATUS_FIX
+        navsat.position_covariance_type = NavSatFix.COVARIANCE_TYPE_UNKNOWN
+        self.navsat_pub.publish(navsat)
+        if self.origin is not None:
+            x, y, z = geodetic_to_enu(np.array([lat, lon, amsl]), self.origin)
+            pose = PoseStamped()
+            pose.header.frame_id, pose.header.stamp = "map", stamp
+            pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = (
+                float(x), float(y), float(z))
+            pose.pose.orientation.w = 1.0
+            self.pose_pub.publish(pose)
+
+    # --- mission ---------------------------------------------------------------------------
+    def _on_goal(self, goal):
+        if not self.active:
+            self.get_logger().warn("rejecting mission: bridge is not active")
+            return GoalResponse.REJECT
+        if self.busy:
+            self.get_logger().warn("rejecting mission: another mission is running")
+            return GoalResponse.REJECT
+        return GoalResponse.ACCEPT
+
+    def _execute(self, goal_handle):
+        self.busy = True
+        try:
+            return self._run_mission(goal_handle)
+        except Exception as error:  # answer the goal whatever went wrong inside
+            self.get_logger().error(f"mission crashed: {traceback.format_exc()}")
+            goal_handle.abort()
+            return Result(error_code=Result.INTERNAL_ERROR, message=f"internal error: {error}")
+        finally:
+            self.busy = False
+
+    def _fail(self, goal_handle, code: int, message: str):
+        self.get_logger().error(message)
+        goal_handle.abort()
+        return Result(error_code=code, message=message)
+
+    def _run_mission(self, goal_handle):
+        started = time.monotonic()
+        try:
+            views = viewpoints_from_msg(goal_handle.request.viewpoints)
+        except ValueError as error:
+            return self._fail(goal_handle, Result.INVALID_REQUEST, f"bad viewpoints: {error}")
+        if self.origin is None:
+            return self._fail(goal_handle, Result.VALIDATION_FAILED,
+                              "no map origin: set origin_* parameters or publish /proxy/mesh")
+        problems = validate_mission(views, self.limits, self.safety)
+        if problems:
+            return self._fail(goal_handle, Result.VALIDATION_FAILED,
+                              "mission rejected before upload: " + " | ".join(problems))
+        waypoints = viewpoints_to_waypoints(views, self.origin, home_altitude=self.home[2],
+                                            speed_m_s=self.speed)
+        items = waypoints_to_raw_items(waypoints)
+        if self.export_dir:
+            export_plan(Path(self.export_dir), views,
+                        np.vstack([self.home, views.positions, self.home]),
+                        self.origin, self.speed, self.firmware)
+        try:
+            client = self._connected_client()
+            client.upload(items)
+        except MavlinkClientError as error:
+            code = Result.LINK_LOST if isinstance(error, LinkError) else Result.UPLOAD_FAILED
+            return self._fail(goal_handle, code, f"upload failed: {error}")
+        self.get_logger().info(f"uploaded {len(views)} viewpoints ({len(items)} items)")
+        if not goal_handle.request.start:
+            goal_handle.succeed()
+            return Result(error_code=Result.OK, message=f"uploaded {len(views)} viewpoints; "
+                          "not started (goal.start is false)")
+        try:
+            client.start()
+        except MavlinkClientError as error:
+            return self._fail(goal_handle, Result.START_FAILED, f"start failed: {error}")
+        return self._monitor(goal_handle, client, len(views), started)
+
+    def _monitor(self, goal_handle, client: MissionClient, num_views: int, started: float):
+        feedback = ExecuteMission.Feedback(total_items=num_views)
+        lost_since = None
+        deadline = time.monotonic() + self.mission_timeout_s
+        photos_taken = 0
+        while True:
+            if goal_handle.is_cancel_requested:
+                held = client.hold()
+                goal_handle.canceled()
+                state = "vehicle holding position" if held else "the vehicle did not confirm HOLD"
+                return Result(error_code=Result.CANCELED,
+                              message=f"mission canceled by the client; {state}",
+                              photos_taken=photos_taken)
+            if time.monotonic() > deadline:
+                return self._fail(goal_handle, Result.INTERNAL_ERROR,
+                                  f"mission not finished within {self.mission_timeout_s} s")
+            if not client.is_connected():
+                lost_since = lost_since or time.monotonic()
+                if time.monotonic() - lost_since > self.connect_timeout_s:
+                    return self._fail(goal_handle, Result.LINK_LOST,
+                                      f"vehicle link lost for {self.connect_timeout_s} s during "
+                                      f"the mission after {photos_taken} of {num_views} photos")
+                time.sleep(0.1)
+                continue
+            lost_since = None
+            current, _total = client.progress()
+            finished = client.is_finished()
+            photos_taken = num_views if finished else viewpoints_done(current, num_views)
+            feedback.current_item = photos_taken
+            fix = client.position()
+            if fix is not None and self.origin is not None:
+                x, y, z = geodetic_to_enu(np.array([fix[0], fix[1], fix[3]]), self.origin)
+                feedback.position.x, feedback.position.y, feedback.position.z = (
+                    float(x), float(y), float(z))
+            goal_handle.publish_feedback(feedback)
+            if finished:
+                goal_handle.succeed()
+                elapsed = time.monotonic() - started
+                self.get_logger().info(f"mission finished: {num_views} photos in {elapsed:.0f} s")
+                return Result(error_code=Result.OK, message="mission finished",
+                              photos_taken=num_views, flight_time_s=elapsed)
+            time.sleep(0.2)
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = MissionBridgeNode()
+    executor = MultiThreadedExecutor(num_threads=4)
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,211 @@
+"""MissionClient against the simulated vehicle: real MAVSDK on both ends, over UDP loopback."""
+
+import dataclasses
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pymap3d
+import pytest
+
+from recon_core.exports import write_qgc_plan
+from recon_core.mavlink_client import LinkError, MissionClient, UploadError
+from recon_core.mission import (
+    MissionWaypoint,
+    mission_differences,
+    mission_item_count,
+    waypoints_to_raw_items,
+)
+from recon_core.vehicle_sim import SimulatedVehicle
+
+HOME = (52.0787, 4.2889, 3.0)
+SPEEDUP = 20.0
+MAV_CMD_NAV_WAYPOINT = 16
+MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW = 1000
+MAV_CMD_IMAGE_START_CAPTURE = 2000
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def waypoints_near_home(count: int = 4) -> list[MissionWaypoint]:
+    """A loop of 20-50 m legs, each waypoint with its own altitude, speed and camera pointing."""
+    plan = [  # east, north, relative altitude, speed, gimbal pitch, camera heading
+        (30.0, 0.0, 20.0, 8.0, -30.0, 45.0),
+        (30.0, 40.0, 25.0, 12.0, -45.0, 135.0),
+        (0.0, 40.0, 30.0, 10.0, -60.0, 225.0),
+        (-20.0, 10.0, 20.0, 9.0, -90.0, 315.0),
+    ]
+    waypoints = []
+    for east, north, altitude, speed, pitch, heading in plan[:count]:
+        latitude, longitude, _ = pymap3d.enu2geodetic(east, north, altitude, *HOME)
+        waypoints.append(MissionWaypoint(float(latitude), float(longitude), altitude, speed, pitch, heading))
+    return waypoints
+
+
+def distance_m(latitude, longitude, relative_altitude, waypoint: MissionWaypoint) -> float:
+    east, north, up = pymap3d.geodetic2enu(latitude, longitude, HOME[2] + relative_altitude,
+                                           waypoint.latitude_deg, waypoint.longitude_deg,
+                                           HOME[2] + waypoint.relative_altitude_m)
+    return math.sqrt(east**2 + north**2 + up**2)
+
+
+def angle_difference_deg(a: float, b: float) -> float:
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
+def wait_for(condition, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, f"{what} within {timeout_s} s"
+        time.sleep(0.05)
+
+
+def wait_until_finished(client: MissionClient, timeout_s: float = 20.0) -> None:
+    wait_for(client.is_finished, timeout_s, "mission finished")
+
+
+@pytest.fixture
+def port() -> int:
+    return free_udp_port()
+
+
+@pytest.fixture
+def vehicle(port):
+    with SimulatedVehicle(port, home=HOME, speed_m_s=10.0, speedup=SPEEDUP) as simulated:
+        yield simulated
+
+
+@pytest.fixture
+def client(port, vehicle):
+    with MissionClient(f"udpin://127.0.0.1:{port}", system_timeout_s=5.0) as connected:
+        connected.connect()
+        yield connected
+
+
+def test_mission_is_flown_and_photos_fire_at_the_waypoints(vehicle, client):
+    waypoints = waypoints_near_home()
+    client.upload(waypoints_to_raw_items(waypoints))
+    total = mission_item_count(len(waypoints))
+    assert client.progress() == (0, total)
+    client.start()
+    wait_until_finished(client)
+
+    assert client.progress() == (total, total)
+    assert vehicle.is_finished
+    photos = vehicle.photo_log
+    assert len(photos) == len(waypoints)
+    assert [photo["time_s"] for photo in photos] == sorted(photo["time_s"] for photo in photos)
+    for photo, waypoint in zip(photos, waypoints, strict=True):
+        assert distance_m(photo["latitude_deg"], photo["longitude_deg"], photo["relative_altitude_m"],
+                          waypoint) < 2.0
+        assert photo["gimbal_pitch_deg"] == pytest.approx(waypoint.gimbal_pitch_deg, abs=1e-3)
+        assert angle_difference_deg(photo["gimbal_yaw_deg"], waypoint.gimbal_yaw_deg) < 1e-3
+
+    position = client.position()
+    assert position is not None
+    latitude, longitude, relative_altitude, absolute_altitude = position
+    assert distance_m(latitude, longitude, relative_altitude, waypoints[-1]) < 2.0
+    assert absolute_altitude == pytest.approx(HOME[2] + relative_altitude, abs=0.1)
+
+
+def test_downloaded_mission_and_qgc_import_equal_the_uploaded_items(vehicle, client, tmp_path):
+    waypoints = waypoints_near_home(3)
+    items = waypoints_to_raw_items(waypoints)
+    client.upload(items)
+    assert mission_differences(items, client.download()) == []
+    # The simulator hears of the upload through a MAVSDK callback, shortly after the client.
+    wait_for(lambda: len(vehicle.mission_items) == len(items), 2.0, "vehicle has the mission")
+    assert [item.command for item in vehicle.mission_items] == [item.command for item in items]
+
+    plan = tmp_path / "mission.plan"
+    write_qgc_plan(plan, items, HOME, cruise_speed=8.0, firmware="generic")
+    assert mission_differences(items, client.import_qgc_plan(plan)) == []
+    offline = MissionClient("udpin://127.0.0.1:1").import_qgc_plan(plan)
+    assert mission_differences(items, offline) == []
+
+
+def test_mission_differences_notice_a_changed_item():
+    items = waypoints_to_raw_items(waypoints_near_home(2))
+    moved = list(items)
+    moved[1] = dataclasses.replace(items[1], x=items[1].x + 1)
+    assert mission_differences(items, moved) == [f"item 1: x {items[1].x} != {items[1].x + 1}"]
+    assert mission_differences(items, items[:-1]) == [f"{len(items)} items expected, {len(items) - 1} found"]
+
+
+def test_broken_plan_file_is_a_clear_error(tmp_path):
+    (tmp_path / "broken.plan").write_text("{not json")
+    with pytest.raises(ValueError, match="broken.plan"):
+        MissionClient("udpin://127.0.0.1:1").import_qgc_plan(tmp_path / "broken.plan")
+    with pytest.raises(FileNotFoundError):
+        MissionClient("udpin://127.0.0.1:1").import_qgc_plan(tmp_path / "missing.plan")
+
+
+def test_connect_without_vehicle_raises_link_error_in_time(port):
+    client = MissionClient(f"udpin://127.0.0.1:{port}")
+    started = time.monotonic()
+    with pytest.raises(LinkError, match=str(port)):
+        client.connect(timeout_s=1.0)
+    assert time.monotonic() - started < 3.0
+    assert not client.is_connected()
+
+
+def test_vehicle_lost_before_upload_fails_cleanly_and_a_new_vehicle_works(port):
+    waypoints = waypoints_near_home(2)
+    with MissionClient(f"udpin://127.0.0.1:{port}", system_timeout_s=5.0) as client:
+        first = SimulatedVehicle(port, home=HOME, speedup=SPEEDUP)
+        first.start()
+        client.connect()
+        first.stop()
+        started = time.monotonic()
+        with pytest.raises((UploadError, LinkError), match="upload"):
+            client.upload(waypoints_to_raw_items(waypoints))
+        assert time.monotonic() - started < client.system_timeout_s + 2.0
+        assert first.mission_items == []
+
+        with SimulatedVehicle(port, home=HOME, speedup=SPEEDUP) as second:
+            client.connect()
+            client.upload(waypoints_to_raw_items(waypoints))
+            wait_for(lambda: sum(item.command == MAV_CMD_NAV_WAYPOINT for item in second.mission_items) == 2,
+                     2.0, "second vehicle has both waypoints")
+            assert client.progress() == (0, mission_item_count(2))
+
+
+def test_command_line_simulator_writes_its_photo_log(port, tmp_path):
+    photo_log = tmp_path / "photos.json"
+    command = [sys.executable, "-m", "recon_core.vehicle_sim", "--port", str(port),
+               "--home", ",".join(map(str, HOME)), "--speed", "10", "--speedup", str(SPEEDUP),
+               "--photo-log", str(photo_log)]
+    simulator = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                                 env=os.environ | {"PYTHONUNBUFFERED": "1"})
+    try:
+        ready = f"simulated vehicle ready on udpout://127.0.0.1:{port}"
+        lines = iter(simulator.stdout.readline, "")  # MAVSDK logs to stdout as well
+        assert any(line.strip() == ready for line in lines)
+        waypoints = waypoints_near_home(2)
+        with MissionClient(f"udpin://127.0.0.1:{port}", system_timeout_s=5.0) as client:
+            client.connect()
+            client.upload(waypoints_to_raw_items(waypoints))
+            client.start()
+            wait_until_finished(client)
+        simulator.send_signal(signal.SIGTERM)
+        assert simulator.wait(timeout=10) == 0
+    finally:
+        simulator.kill()
+        simulator.wait()
+
+    photos = json.loads(photo_log.read_text())
+    assert len(photos) == len(waypoints)
+    for photo, waypoint in zip(photos, waypoints, strict=True):
+        assert distance_m(photo["latitude_deg"], photo["longitude_deg"], photo["relative_altitude_m"],
+                          waypoint) < 2.0
