@@ -21,7 +21,7 @@ bench: bootstrap
 	$(PY) bench/run_bench.py
 
 lint: bootstrap
-	$(VENV)/bin/ruff check src tests bench scripts
+	$(VENV)/bin/ruff check src tests bench scripts launch
 
 lock: bootstrap
 	$(PY) -m pip freeze --exclude-editable | sort -f > constraints.txt

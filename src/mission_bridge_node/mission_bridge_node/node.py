@@ -268,6 +268,12 @@ class MissionBridgeNode(LifecycleNode):
                         self.origin, self.speed, self.firmware)
         try:
             client = self._connected_client()
+            # An armed vehicle still in mission mode would fly a new mission on upload: hold it
+            # first, so that only goal.start ever starts one.
+            if client.is_armed() and not client.hold():
+                return self._fail(goal_handle, Result.UPLOAD_FAILED,
+                                  "the vehicle is armed and did not confirm HOLD: not replacing "
+                                  "its mission")
             client.upload(items)
         except MavlinkClientError as error:
             code = Result.LINK_LOST if isinstance(error, LinkError) else Result.UPLOAD_FAILED
@@ -318,11 +324,13 @@ class MissionBridgeNode(LifecycleNode):
                 feedback.position.x, feedback.position.y, feedback.position.z = (
                     float(x), float(y), float(z))
             goal_handle.publish_feedback(feedback)
-            if finished:
+            # The last item is a return to launch: the mission is over once the vehicle has
+            # landed and disarmed.
+            if finished and not client.is_armed():
                 goal_handle.succeed()
                 elapsed = time.monotonic() - started
                 self.get_logger().info(f"mission finished: {num_views} photos in {elapsed:.0f} s")
-                return Result(error_code=Result.OK, message="mission finished",
+                return Result(error_code=Result.OK, message="mission finished; vehicle landed",
                               photos_taken=num_views, flight_time_s=elapsed)
             time.sleep(0.2)
 

@@ -52,11 +52,21 @@ def read_graph_config(params_file: Path, domain_id: int | None = None,
         data = yaml.safe_load(Path(params_file).read_text(encoding="utf-8")) or {}
     except (OSError, yaml.YAMLError) as error:
         raise ValueError(f"cannot read graph config {params_file}: {error}") from error
-    settings = (data.get("/recon_graph") or data.get("recon_graph") or {}).get("ros__parameters", {})
-    nodes = list(settings.get("nodes", NODE_MODULES))
+    if not isinstance(data, dict):
+        raise ValueError(f"{params_file}: expected a ROS 2 parameters file (a mapping of "
+                         f"/node: ros__parameters:), got a {type(data).__name__}")
+    section = data.get("/recon_graph") or data.get("recon_graph") or {}
+    settings = (section.get("ros__parameters") if isinstance(section, dict) else None) or {}
+    if not isinstance(settings, dict):
+        raise ValueError(f"{params_file}: /recon_graph ros__parameters must be a mapping")
+    nodes = settings.get("nodes", list(NODE_MODULES))
+    if isinstance(nodes, str) or not isinstance(nodes, list):
+        raise ValueError(f"{params_file}: nodes must be a list of node names, got {nodes!r}")
     unknown = [n for n in nodes if n not in NODE_MODULES]
     if unknown:
         raise ValueError(f"unknown nodes {unknown}; known: {sorted(NODE_MODULES)}")
+    if len(set(nodes)) != len(nodes) or not nodes:
+        raise ValueError(f"{params_file}: nodes must name each node once, at least one: {nodes}")
     chosen_domain = int(settings.get("domain_id", 0) if domain_id is None else domain_id)
     if not 0 <= chosen_domain <= 232:
         raise ValueError(f"ROS domain id must be in 0..232, got {chosen_domain}")

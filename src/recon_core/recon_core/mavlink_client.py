@@ -176,6 +176,10 @@ class MissionClient:
             reason = "no answer" if started is None else started[0].name
             raise StartError(f"vehicle did not start the mission: {reason} ({self._link_state()})")
 
+    def is_armed(self) -> bool:
+        """Whether the vehicle reports itself armed (flying, or about to)."""
+        return self._telemetry is not None and self._telemetry.armed()
+
     def hold(self, timeout_s: float | None = None) -> bool:
         """Pause the mission (the vehicle holds position); whether the vehicle confirmed it."""
         timeout_s = self.system_timeout_s if timeout_s is None else timeout_s

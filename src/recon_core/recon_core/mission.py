@@ -1,6 +1,7 @@
 """From planned viewpoints to a MAVLink mission, and the checks before one may fly.
 
-A mission starts with one MAV_CMD_DO_CHANGE_SPEED (178) item; then every viewpoint becomes
+A mission starts with one MAV_CMD_DO_CHANGE_SPEED (178) item and ends with
+MAV_CMD_NAV_RETURN_TO_LAUNCH (20: fly home, land, disarm). In between, every viewpoint becomes
 three MAVLink mission items (MAV_FRAME_GLOBAL_RELATIVE_ALT for the waypoint,
 MAV_FRAME_MISSION for the commands):
 
@@ -24,6 +25,7 @@ from recon_core.frames import enu_to_geodetic, optical_to_gimbal
 from recon_core.planning.constraints import FlightConstraints, SafetyChecker
 
 MAV_CMD_NAV_WAYPOINT = 16
+MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
 MAV_CMD_DO_CHANGE_SPEED = 178
 MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW = 1000
 MAV_CMD_IMAGE_START_CAPTURE = 2000
@@ -33,13 +35,15 @@ GIMBAL_MANAGER_FLAGS_YAW_LOCK = 16
 SPEED_TYPE_GROUND = 1
 PREAMBLE_ITEMS = 1
 """Items before the first viewpoint: the speed change."""
+POSTAMBLE_ITEMS = 1
+"""Items after the last viewpoint: return to launch."""
 ITEMS_PER_VIEWPOINT = 3
 """Raw items per photo viewpoint: waypoint, gimbal, capture."""
 
 
 def mission_item_count(num_viewpoints: int) -> int:
     """How many MAVLink items a mission of this many viewpoints has."""
-    return PREAMBLE_ITEMS + ITEMS_PER_VIEWPOINT * num_viewpoints
+    return PREAMBLE_ITEMS + ITEMS_PER_VIEWPOINT * num_viewpoints + POSTAMBLE_ITEMS
 
 
 def viewpoints_done(items_done: int, num_viewpoints: int) -> int:
@@ -115,6 +119,7 @@ def waypoints_to_raw_items(waypoints: list[MissionWaypoint], hold_s: float = 1.0
                                     GIMBAL_MANAGER_FLAGS_YAW_LOCK, 0, 0.0))
         items.append(RawMissionItem(len(items), MAV_FRAME_MISSION, MAV_CMD_IMAGE_START_CAPTURE,
                                     0.0, 0.0, 1.0, 0.0, 0, 0, 0.0))
+    items.append(RawMissionItem(len(items), MAV_FRAME_MISSION, MAV_CMD_NAV_RETURN_TO_LAUNCH))
     return items
 
 

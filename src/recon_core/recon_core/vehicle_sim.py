@@ -44,6 +44,7 @@ from mavsdk.plugins.telemetry_server.telemetry_server import (
 )
 
 MAV_CMD_NAV_WAYPOINT = 16
+MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
 MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_DO_CHANGE_SPEED = 178
 MAV_CMD_DO_MOUNT_CONTROL = 205
@@ -114,6 +115,8 @@ class SimulatedVehicle:
         self._speed_m_s = speed_m_s
         """The current horizontal speed: DO_CHANGE_SPEED changes it until the next upload."""
         self._hold_left_s: float | None = None
+        self._landed_after_rtl = False
+        """Set by the flight loop when a return to launch touched down: disarm the server."""
         self._gimbal_pitch_deg = 0.0
         self._gimbal_yaw_deg = 0.0
         self._gimbal_yaw_is_heading = False
@@ -250,9 +253,12 @@ class SimulatedVehicle:
                 self._sim_time_s += dt_s
                 completed = self._step(dt_s)
                 snapshot = _Kinematics(**vars(self._state))
+                disarm, self._landed_after_rtl = self._landed_after_rtl, False
             # MAVSDK calls go outside the lock: the server queues callbacks that take it.
             for _ in range(completed):
                 self._missions.set_current_item_complete()
+            if disarm:
+                self._actions.set_armed_state(False)
             self._publish(snapshot, publish_home=ticks % self._ticks_per_second == 0)
             ticks += 1
             next_tick += self._tick_s
@@ -280,7 +286,12 @@ class SimulatedVehicle:
         while time_left_s > 0 and self._current < len(self._items):
             item = self._items[self._current]
             target = self._nav_target(item)
-            if target is not None:
+            if item.command == MAV_CMD_NAV_RETURN_TO_LAUNCH:
+                remaining = self._return_and_land(time_left_s)
+                if remaining is None:
+                    return completed
+                time_left_s = remaining
+            elif target is not None:
                 if self._hold_left_s is None:
                     if math.isfinite(item.param4):
                         self._state.heading_deg = item.param4 % 360.0
@@ -301,6 +312,23 @@ class SimulatedVehicle:
             self._current += 1
             completed += 1
         return completed
+
+    def _return_and_land(self, time_left_s: float) -> float | None:
+        """Fly home at the current altitude, descend, land and disarm (like PX4's RTL with
+        the return altitude at or below the current one); the time left over once landed, or
+        None while on the way."""
+        if math.hypot(self._state.east, self._state.north) > 0.0:
+            remaining = self._move_towards((0.0, 0.0, self._state.up), 0.0, time_left_s)
+            if remaining is None:
+                return None
+            time_left_s = remaining
+        remaining = self._move_towards((0.0, 0.0, 0.0), 0.0, time_left_s)
+        if remaining is None:
+            return None
+        self._armed = False
+        self._mission_mode = False
+        self._landed_after_rtl = True
+        return remaining
 
     def _nav_target(self, item: MissionItem) -> tuple[float, float, float] | None:
         """The ENU point a navigation item flies to, or None for an action item."""

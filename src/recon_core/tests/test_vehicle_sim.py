@@ -112,11 +112,14 @@ def test_mission_is_flown_and_photos_fire_at_the_waypoints(vehicle, client):
         assert photo["gimbal_pitch_deg"] == pytest.approx(waypoint.gimbal_pitch_deg, abs=1e-3)
         assert angle_difference_deg(photo["gimbal_yaw_deg"], waypoint.gimbal_yaw_deg) < 1e-3
 
+    # The mission ends with a return to launch: home, landed, disarmed.
+    wait_for(lambda: not client.is_armed(), 5.0, "disarmed after landing")
     position = client.position()
     assert position is not None
     latitude, longitude, relative_altitude, absolute_altitude = position
-    assert distance_m(latitude, longitude, relative_altitude, waypoints[-1]) < 2.0
-    assert absolute_altitude == pytest.approx(HOME[2] + relative_altitude, abs=0.1)
+    assert pymap3d.geodetic2enu(latitude, longitude, absolute_altitude, *HOME) == pytest.approx(
+        (0.0, 0.0, 0.0), abs=0.1)
+    assert relative_altitude == pytest.approx(0.0, abs=0.1)
 
 
 def test_downloaded_mission_and_qgc_import_equal_the_uploaded_items(vehicle, client, tmp_path):

@@ -16,7 +16,7 @@
     front_overlap: 0.8
     side_overlap: 0.7
     oblique_pitch_deg: 45.0
-    # Tour solver time (s); keeps cancel latency under a second.
+    # Tour solver time budget (s); a cancel interrupts it at once.
     tour_time_limit_s: 0.8
     # Geofence polygon as flat x0, y0, x1, y1, ... in map metres; fewer than 3 points = none.
     geofence: [0.0]

@@ -33,13 +33,16 @@ class FlightConstraints:
 
 
 def polygon_from_flat(flat) -> list[tuple[float, float]]:
-    """A flat [x0, y0, x1, y1, ...] list (a ROS parameter) -> polygon; fewer than 3 vertices
-    means no polygon."""
+    """A flat [x0, y0, x1, y1, ...] list (a ROS parameter) -> polygon. Empty or one value
+    (``[0.0]``: ROS 2 parameters cannot be empty double arrays) means no polygon; anything else
+    must be at least 3 (x, y) vertices."""
     values = [float(v) for v in flat]
-    if len(values) < 6:
+    if len(values) <= 1:
         return []
     if len(values) % 2:
-        raise ValueError("a polygon needs an even number of values (x, y pairs)")
+        raise ValueError(f"a polygon needs an even number of values (x, y pairs), got {len(values)}")
+    if len(values) < 6:
+        raise ValueError(f"a polygon needs at least 3 vertices, got {len(values) // 2}")
     return list(zip(values[0::2], values[1::2]))
 
 
@@ -52,6 +55,13 @@ class SafetyReport:
     inside_proxy: np.ndarray
     in_geofence: np.ndarray
     constraints: FlightConstraints
+
+    @classmethod
+    def concatenate(cls, reports: list[SafetyReport]) -> SafetyReport:
+        """One report of consecutive chunks checked under the same constraints."""
+        fields = ("in_altitude_band", "clearance_m", "inside_proxy", "in_geofence")
+        return cls(*(np.concatenate([getattr(r, f) for r in reports]) for f in fields),
+                   reports[0].constraints)
 
     @property
     def ok(self) -> np.ndarray:

@@ -11,7 +11,7 @@ import trimesh
 
 from recon_core.camera import CameraModel, ViewSet
 from recon_core.errors import PlanningError, PlanningErrorCode
-from recon_core.planning.constraints import FlightConstraints, SafetyChecker
+from recon_core.planning.constraints import FlightConstraints, SafetyChecker, SafetyReport
 from recon_core.planning.oblique import ObliqueGridConfig
 from recon_core.planning.tour import TourConfig, order_viewpoints, tour_length
 from recon_core.sampling import SamplePoints
@@ -60,8 +60,11 @@ class Progress:
         if self._report is not None:
             self._report(iteration, num_views)
 
+    def is_canceled(self) -> bool:
+        return self._canceled is not None and bool(self._canceled())
+
     def check_canceled(self) -> None:
-        if self._canceled is not None and self._canceled():
+        if self.is_canceled():
             raise PlanningError(PlanningErrorCode.CANCELED, "planning canceled")
 
 
@@ -98,6 +101,20 @@ class PlanResult:
     planning_time_s: float
 
 
+SAFETY_CHUNK = 1024
+"""Viewpoints safety-checked between two cancel checks (~0.1 s of work)."""
+
+
+def _check_safety(safety: SafetyChecker, positions: np.ndarray, constraints: FlightConstraints,
+                  progress: Progress) -> SafetyReport:
+    """The safety check in chunks, so that a cancel is honoured quickly on large plans."""
+    reports = []
+    for start in range(0, max(len(positions), 1), SAFETY_CHUNK):
+        progress.check_canceled()
+        reports.append(safety.check(positions[start:start + SAFETY_CHUNK], constraints))
+    return SafetyReport.concatenate(reports)
+
+
 def plan_acquisition(context: PlanningContext, request: PlanRequest,
                      progress: Progress | None = None) -> PlanResult:
     """Run the requested planner and make its proposal flyable."""
@@ -120,8 +137,11 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
         raise PlanningError(PlanningErrorCode.INVALID_REQUEST, str(error)) from None
     progress.check_canceled()
 
-    report = context.safety.check(proposal.positions, constraints)
+    report = _check_safety(context.safety, proposal.positions, constraints, progress)
     views = proposal.subset(np.nonzero(report.ok)[0])
+    if len(proposal) == 0:
+        raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
+                            f"planner {request.planner!r} proposed no viewpoints")
     if len(views) == 0:
         raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
                             f"all {len(proposal)} proposed viewpoints violate the constraints "
@@ -133,7 +153,8 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
     progress.check_canceled()
 
     home = np.asarray(request.home, dtype=float).reshape(3)
-    order = order_viewpoints(views.positions, home, request.tour)
+    order = order_viewpoints(views.positions, home, request.tour, should_stop=progress.is_canceled)
+    progress.check_canceled()
     views = views.subset(order)
     path = np.vstack([home, views.positions, home])
     length = tour_length(path)

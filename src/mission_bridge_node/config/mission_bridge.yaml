@@ -1,0 +1,38 @@
+/mission_bridge:
+  ros__parameters:
+    # MAVLink endpoint as a MAVSDK connection URL. PX4 SITL and `recon vehicle-sim` send to
+    # UDP 14540 on this machine; a telemetry radio is e.g. serial:///dev/ttyUSB0:57600.
+    mavlink_endpoint: udpin://0.0.0.0:14540
+    # Seconds to wait for a heartbeat per attempt, attempts after the first, first backoff (s,
+    # doubled per attempt).
+    connect_timeout_s: 10.0
+    link_retries: 3
+    retry_backoff_s: 1.0
+    # Configure and activate on start-up; false = drive the lifecycle yourself
+    # (ros2 lifecycle set /mission_bridge configure | activate).
+    autostart: false
+    # Geodetic origin of the map frame (deg, deg, m above the WGS84 ellipsoid);
+    # all zero = take it from /proxy/mesh.
+    origin_latitude: 0.0
+    origin_longitude: 0.0
+    origin_altitude: 0.0
+    # Take-off point in map metres: mission altitudes are relative to its z.
+    home: [0.0, 0.0, 0.0]
+    # Cruise speed (m/s), sent as the mission's first item.
+    speed: 8.0
+    # Validation before upload: altitude band (map z, m), clearance from the proxy (m),
+    # geofence polygon (flat x0, y0, x1, y1, ... in map metres; fewer than 3 points = none).
+    min_altitude: 20.0
+    max_altitude: 120.0
+    min_distance_to_proxy: 8.0
+    geofence: [0.0]
+    # Most MAVLink items per mission and longest leg between viewpoints (m).
+    max_items: 2000
+    max_leg_m: 500.0
+    # Where each validated mission is exported (QGC .plan, KML, COLMAP, CSV); empty = nowhere.
+    export_dir: ""
+    # QGC .plan firmware type: px4 | ardupilot | generic.
+    firmware: px4
+    telemetry_rate_hz: 2.0
+    # A mission not finished (landed) within this many seconds fails.
+    mission_timeout_s: 3600.0

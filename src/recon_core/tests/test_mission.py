@@ -1,0 +1,262 @@
+"""From viewpoints to MAVLink mission items, and the checks before a mission may fly."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from recon_core.camera import CameraModel, ViewSet
+from recon_core.frames import geodetic_to_enu, gimbal_to_optical, look_at
+from recon_core.mission import (
+    MissionLimits,
+    MissionWaypoint,
+    RawMissionItem,
+    mission_differences,
+    mission_item_count,
+    validate_mission,
+    viewpoints_done,
+    viewpoints_to_waypoints,
+    waypoints_to_raw_items,
+)
+from recon_core.planning.constraints import FlightConstraints, SafetyChecker
+
+ORIGIN = (52.0705, 4.3007, 3.5)  # The Hague, origin altitude 3.5 m
+CAMERA = CameraModel.from_hfov(800, 600, 70.0)
+RNG = np.random.default_rng(21)
+
+
+@pytest.fixture(scope="module")
+def checker():
+    ground = trimesh.creation.box((400.0, 400.0, 1.0)).apply_translation([0, 0, -0.5])
+    building = trimesh.creation.box((20.0, 20.0, 30.0)).apply_translation([0, 0, 15.0])
+    return SafetyChecker(trimesh.util.concatenate([ground, building]))
+
+
+def gimbal_views(n=12):
+    positions = np.column_stack([RNG.uniform(-150, 150, (n, 2)), RNG.uniform(20, 110, n)])
+    headings = RNG.uniform(0, 360, n)
+    pitches = RNG.uniform(-90, 0, n)
+    pitches[0] = -90.0
+    return ViewSet(positions, gimbal_to_optical(headings, pitches), CAMERA), headings, pitches
+
+
+def safe_line(n=6, spacing=20.0):
+    positions = np.column_stack([60.0 + spacing * np.arange(n), np.full(n, 50.0), np.full(n, 60.0)])
+    return ViewSet(positions, np.stack([gimbal_to_optical(0.0, -90.0)] * n), CAMERA)
+
+
+# --- viewpoints -> waypoints ----------------------------------------------------------------
+
+def test_waypoints_round_trip_to_enu_and_relative_altitude():
+    views, _, _ = gimbal_views()
+    home_altitude = 2.25
+    waypoints = viewpoints_to_waypoints(views, ORIGIN, home_altitude=home_altitude, speed_m_s=6.5,
+                                        acceptance_radius_m=2.0)
+    assert len(waypoints) == len(views)
+    lla = np.array([[w.latitude_deg, w.longitude_deg, ORIGIN[2] + home_altitude + w.relative_altitude_m]
+                    for w in waypoints])
+    np.testing.assert_allclose(geodetic_to_enu(lla, ORIGIN), views.positions, atol=0.01)
+    np.testing.assert_allclose([w.relative_altitude_m for w in waypoints],
+                               views.positions[:, 2] - home_altitude, atol=1e-9)
+    assert all(w.speed_m_s == 6.5 and w.acceptance_radius_m == 2.0 for w in waypoints)
+    # North of the origin is a larger latitude, East a larger longitude.
+    lat = np.array([w.latitude_deg for w in waypoints])
+    lon = np.array([w.longitude_deg for w in waypoints])
+    np.testing.assert_array_equal(np.sign(lon - ORIGIN[1]), np.sign(views.positions[:, 0]))
+    np.testing.assert_array_equal(np.sign(lat - ORIGIN[0]), np.sign(views.positions[:, 1]))
+
+
+def test_waypoint_heading_and_pitch_match_the_gimbal_angles():
+    views, headings, pitches = gimbal_views()
+    waypoints = viewpoints_to_waypoints(views, ORIGIN)
+    yaw = np.array([w.gimbal_yaw_deg for w in waypoints])
+    pitch = np.array([w.gimbal_pitch_deg for w in waypoints])
+    np.testing.assert_allclose((yaw - headings + 180) % 360 - 180, 0.0, atol=1e-7)
+    np.testing.assert_allclose(pitch, pitches, atol=1e-7)
+    assert np.all((yaw >= 0) & (yaw < 360))
+
+
+def test_waypoint_heading_and_pitch_of_look_at_views():
+    positions = np.array([[0, 0, 50], [30, 0, 40], [0, -20, 60], [-10, 10, 30]], float)
+    targets = np.array([[0, 40, 0], [0, 0, 10], [5, -20, 0], [-20, 0, 30]], float)
+    views = ViewSet(positions, np.stack([look_at(p, t) for p, t in zip(positions, targets)]), CAMERA)
+    waypoints = viewpoints_to_waypoints(views, ORIGIN)
+    d = targets - positions
+    want_yaw = np.degrees(np.arctan2(d[:, 0], d[:, 1])) % 360  # clockwise from North
+    want_pitch = np.degrees(np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])))
+    np.testing.assert_allclose([w.gimbal_yaw_deg for w in waypoints], want_yaw, atol=1e-7)
+    np.testing.assert_allclose([w.gimbal_pitch_deg for w in waypoints], want_pitch, atol=1e-7)
+    assert want_yaw.tolist() == pytest.approx([0.0, 270.0, 90.0, 225.0])
+
+
+def test_single_viewpoint_mission():
+    views = ViewSet([[10.0, 20.0, 30.0]], [gimbal_to_optical(45.0, -30.0)], CAMERA)
+    (waypoint,) = viewpoints_to_waypoints(views, ORIGIN)
+    assert waypoint.gimbal_yaw_deg == pytest.approx(45.0)
+    assert waypoint.gimbal_pitch_deg == pytest.approx(-30.0)
+    assert len(waypoints_to_raw_items([waypoint])) == mission_item_count(1)
+
+
+# --- waypoints -> raw items ---------------------------------------------------------------
+
+def waypoint(lat=52.0, lon=4.0, **extra):
+    values = dict(latitude_deg=lat, longitude_deg=lon, relative_altitude_m=40.0, speed_m_s=7.0,
+                  gimbal_pitch_deg=-45.0, gimbal_yaw_deg=90.0, acceptance_radius_m=1.5) | extra
+    return MissionWaypoint(**values)
+
+
+def test_raw_items_structure():
+    views, _, _ = gimbal_views(5)
+    waypoints = viewpoints_to_waypoints(views, ORIGIN, home_altitude=1.0, speed_m_s=9.0)
+    items = waypoints_to_raw_items(waypoints, hold_s=2.5)
+    assert [item.seq for item in items] == list(range(len(items)))
+    assert len(items) == 1 + 3 * len(waypoints) + 1
+    rtl = items[-1]
+    assert (rtl.command, rtl.frame, rtl.autocontinue) == (20, 2, 1)  # NAV_RETURN_TO_LAUNCH
+    speed = items[0]
+    assert (speed.command, speed.frame) == (178, 2)  # DO_CHANGE_SPEED, MAV_FRAME_MISSION
+    assert (speed.param1, speed.param2, speed.param3) == (1.0, 9.0, -1.0)  # ground speed 9 m/s
+    for k, wp in enumerate(waypoints):
+        nav, gimbal, capture = items[1 + 3 * k: 4 + 3 * k]
+        assert (nav.command, nav.frame) == (16, 3)  # NAV_WAYPOINT, GLOBAL_RELATIVE_ALT
+        assert (nav.param1, nav.param2, nav.param4) == (2.5, wp.acceptance_radius_m, wp.gimbal_yaw_deg)
+        assert nav.x == round(wp.latitude_deg * 1e7) and nav.y == round(wp.longitude_deg * 1e7)
+        assert isinstance(nav.x, int) and isinstance(nav.y, int)
+        assert nav.z == wp.relative_altitude_m
+        assert (gimbal.command, gimbal.frame) == (1000, 2)
+        assert (gimbal.param1, gimbal.param2) == (wp.gimbal_pitch_deg, wp.gimbal_yaw_deg)
+        assert gimbal.x == 16  # GIMBAL_MANAGER_FLAGS_YAW_LOCK: yaw in the earth frame
+        assert (capture.command, capture.frame) == (2000, 2)
+        assert capture.param3 == 1.0  # one image
+        assert all(item.autocontinue == 1 for item in (nav, gimbal, capture))
+
+
+def test_raw_items_round_latitude_and_longitude_to_nearest():
+    # 521234567.6 and -41234567.6 (times 1e7): truncation would give ...567 for both
+    items = waypoints_to_raw_items([waypoint(lat=52.12345676, lon=-4.12345676),
+                                    waypoint(lat=-33.00000004, lon=151.00000004)])
+    assert (items[1].x, items[1].y) == (521234568, -41234568)
+    assert (items[4].x, items[4].y) == (-330000000, 1510000000)
+
+
+def test_raw_items_fly_at_the_first_speed_and_need_a_waypoint():
+    items = waypoints_to_raw_items([waypoint(speed_m_s=4.0), waypoint(speed_m_s=12.0)])
+    assert items[0].param2 == 4.0
+    with pytest.raises(ValueError):
+        waypoints_to_raw_items([])
+
+
+@pytest.mark.parametrize("n", [1, 2, 7])
+def test_item_count_and_viewpoints_done_agree_with_the_items(n):
+    items = waypoints_to_raw_items([waypoint(lat=52.0 + 1e-4 * k) for k in range(n)])
+    assert mission_item_count(n) == len(items)
+    for done in range(len(items) + 1):
+        captured = sum(item.command == 2000 for item in items[:done])
+        assert viewpoints_done(done, n) == captured, done
+    assert viewpoints_done(len(items) + 5, n) == n
+    assert viewpoints_done(-3, n) == 0
+
+
+# --- validate_mission ---------------------------------------------------------------------
+
+LIMITS = MissionLimits(FlightConstraints(min_altitude=20.0, max_altitude=120.0,
+                                         min_distance_to_proxy=8.0))
+
+
+def test_a_safe_mission_validates(checker):
+    assert validate_mission(safe_line(), LIMITS, checker) == []
+
+
+def test_validate_too_many_items(checker):
+    views = safe_line(6)
+    exact = MissionLimits(LIMITS.constraints, max_items=mission_item_count(6))
+    assert validate_mission(views, exact, checker) == []
+    tight = MissionLimits(LIMITS.constraints, max_items=mission_item_count(6) - 1)
+    (problem,) = validate_mission(views, tight, checker)
+    assert f"{mission_item_count(6)} mission items" in problem and str(tight.max_items) in problem
+
+
+def test_validate_too_long_leg(checker):
+    positions = safe_line(5).positions.copy()
+    positions[3:, 1] += 300.0  # leg 2 -> 3 is hypot(20, 300) m
+    views = ViewSet(positions, np.stack([gimbal_to_optical(0.0, -90.0)] * 5), CAMERA)
+    limits = MissionLimits(FlightConstraints(min_altitude=20.0, geofence=[]), max_leg_m=250.0)
+    (problem,) = validate_mission(views, limits, checker)
+    assert "leg 2 -> 3" in problem and f"{math.hypot(20, 300):.0f} m" in problem and "250" in problem
+    assert validate_mission(views, MissionLimits(limits.constraints, max_leg_m=301.0), checker) == []
+
+
+def test_validate_non_finite_positions(checker):
+    for bad in (np.nan, np.inf):
+        positions = safe_line(4).positions.copy()
+        positions[2, 0] = bad
+        views = ViewSet(positions, np.stack([np.eye(3)] * 4), CAMERA)
+        problems = validate_mission(views, LIMITS, checker)
+        assert len(problems) == 1 and "NaN" in problems[0]
+
+
+def test_validate_without_proxy_and_empty():
+    problems = validate_mission(safe_line(), LIMITS, None)
+    assert len(problems) == 1 and "no proxy" in problems[0]
+    empty = ViewSet(np.zeros((0, 3)), np.zeros((0, 3, 3)), CAMERA)
+    assert validate_mission(empty, LIMITS, None) == ["the mission has no viewpoints"]
+
+
+def test_validate_lists_unsafe_viewpoints_by_index(checker):
+    positions = safe_line(6, spacing=4.0).positions.copy()
+    positions[2] = [3.0, -2.0, 25.0]   # inside the building
+    positions[4] = [positions[4, 0], 50.0, 12.0]  # under the altitude band
+    positions[5] = [14.0, 0.0, 25.0]   # 4 m from the building's wall
+    views = ViewSet(positions, np.stack([gimbal_to_optical(0.0, -90.0)] * 6), CAMERA)
+    problems = validate_mission(views, MissionLimits(LIMITS.constraints, max_leg_m=1000.0), checker)
+    assert [p.split(" at ")[0] for p in problems] == ["viewpoint 2", "viewpoint 4", "viewpoint 5"]
+    assert "inside the proxy" in problems[0] and "[3.0, -2.0, 25.0]" in problems[0]
+    assert "altitude band" in problems[1]
+    assert "4.0 m from the proxy" in problems[2]
+
+
+def test_validate_caps_the_list_of_unsafe_viewpoints(checker):
+    positions = np.column_stack([np.linspace(-50, 50, 25), np.full(25, 80.0), np.full(25, 10.0)])
+    views = ViewSet(positions, np.stack([np.eye(3)] * 25), CAMERA)
+    problems = validate_mission(views, LIMITS, checker)
+    assert len(problems) == 11
+    assert problems[-1] == "... and 15 more unsafe viewpoints"
+    assert [p.split(" at ")[0] for p in problems[:10]] == [f"viewpoint {i}" for i in range(10)]
+
+
+# --- mission_differences ------------------------------------------------------------------
+
+def sample_items():
+    return waypoints_to_raw_items([waypoint(lat=52.0 + 1e-4 * k, gimbal_yaw_deg=10.0 * k + 0.123456789)
+                                   for k in range(3)])
+
+
+def test_mission_differences_same_mission():
+    items = sample_items()
+    assert mission_differences(items, list(items)) == []
+    as_float32 = [dataclasses.replace(i, param4=float(np.float32(i.param4)),
+                                      param2=float(np.float32(i.param2)), z=float(np.float32(i.z)))
+                  for i in items]
+    assert mission_differences(items, as_float32) == []
+
+
+def test_mission_differences_reports_each_change():
+    items = sample_items()
+    changed = list(items)
+    changed[1] = dataclasses.replace(items[1], x=items[1].x + 1)
+    changed[2] = dataclasses.replace(items[2], param1=items[2].param1 + 0.01)
+    changed[6] = dataclasses.replace(items[6], command=21)
+    problems = mission_differences(items, changed)
+    assert len(problems) == 3
+    assert problems[0].startswith("item 1: x") and problems[1].startswith("item 2: param1")
+    assert problems[2].startswith("item 6: command")
+    assert mission_differences(items, items[:-1]) == [f"{len(items)} items expected, {len(items) - 1} found"]
+
+
+def test_mission_differences_nan_params():
+    a = [RawMissionItem(0, 2, 178, param4=float("nan"))]
+    assert mission_differences(a, [RawMissionItem(0, 2, 178, param4=float("nan"))]) == []
+    (problem,) = mission_differences(a, [RawMissionItem(0, 2, 178, param4=0.0)])
+    assert "param4" in problem

@@ -1,0 +1,366 @@
+"""The node graph end to end: four node processes started by the graph launcher, real DDS
+between them and this test, real MAVSDK on both ends of a UDP MAVLink link to the simulated
+vehicle (which runs in this process so its photo log and mission can be inspected).
+
+proxy_builder -> /proxy/mesh -> view_planner (-> recon_predictor) -> plan -> mission_bridge
+-> MAVLink -> simulated vehicle.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from mavlink_relay import MavlinkRelay
+from ros_helpers import DEN_HAAG, REPO
+
+from recon_core.camera import ViewSet
+from recon_core.frames import geodetic_to_enu, optical_to_gimbal
+from recon_core.graph_launcher import NodeGraph, read_graph_config
+from recon_core.mavlink_client import MissionClient, from_mavsdk_item
+from recon_core.meshes import load_scene
+from recon_core.mission import mission_differences
+from recon_core.msgconv import fill_viewpoints, viewpoints_from_msg
+from recon_core.vehicle_sim import SimulatedVehicle
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
+
+CROP_SIZE = 80.0
+ALTITUDE = 45.0
+SPEEDUP = 40.0
+CONNECT_TIMEOUT_S = 2.0
+PHOTO_TOLERANCE_M = 1.5
+"""The waypoints' acceptance radius is 1 m; the vehicle fires the photo on arrival."""
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+class Fleet:
+    """The simulated vehicle the bridge talks to; tests kill it and bring it back."""
+
+    def __init__(self, port: int, home: tuple[float, float, float]):
+        self.port, self.home = port, home
+        self.vehicle: SimulatedVehicle | None = None
+
+    def start(self, port: int | None = None) -> SimulatedVehicle:
+        self.stop()
+        self.vehicle = SimulatedVehicle(port or self.port, home=self.home, speed_m_s=10.0,
+                                        speedup=SPEEDUP)
+        self.vehicle.start()
+        return self.vehicle
+
+    def stop(self) -> None:
+        if self.vehicle is not None:
+            self.vehicle.stop()
+            self.vehicle = None
+
+
+@pytest.fixture(scope="module")
+def graph(ros_context, tmp_path_factory):
+    """The launcher's graph from a copy of config/graph.yaml, sized for a 2-core machine."""
+    import rclpy
+    from lifecycle_msgs.srv import ChangeState, GetState
+    from rclpy.action import ActionClient
+
+    from recon_interfaces.action import ExecuteMission, PlanAcquisition
+
+    out = tmp_path_factory.mktemp("graph")
+    scene = load_scene(DEN_HAAG, crop_size=CROP_SIZE)
+    port = free_udp_port()
+    params = yaml.safe_load((REPO / "config" / "graph.yaml").read_text())
+    section = {name.strip("/"): body["ros__parameters"] for name, body in params.items()}
+    section["recon_graph"].update(domain_id=int(os.environ["ROS_DOMAIN_ID"]),
+                                  log_dir=str(out / "logs"))
+    section["proxy_builder"].update(source_path=str(DEN_HAAG), crop_size=CROP_SIZE,
+                                    sample_spacing=4.0)
+    section["view_planner"].update(flight_altitude=ALTITUDE, front_overlap=0.6, side_overlap=0.5,
+                                   tour_time_limit_s=0.3)
+    section["mission_bridge"].update(
+        mavlink_endpoint=f"udpin://127.0.0.1:{port}", autostart=False,
+        connect_timeout_s=CONNECT_TIMEOUT_S, link_retries=1, retry_backoff_s=0.5,
+        export_dir=str(out / "mission"), speed=10.0, mission_timeout_s=240.0)
+    params_file = out / "graph.yaml"
+    params_file.write_text(yaml.safe_dump(params, sort_keys=False))
+
+    nodes = NodeGraph(read_graph_config(params_file), echo=False)
+    nodes.start()
+    node = rclpy.create_node("graph_test_client")
+    handles = {
+        "node": node, "scene": scene, "out": out, "nodes": nodes,
+        "fleet": Fleet(port, scene.origin), "port": port,
+        "plan": ActionClient(node, PlanAcquisition, "/view_planner/plan"),
+        "execute": ActionClient(node, ExecuteMission, "/mission_bridge/execute"),
+        "change_state": node.create_client(ChangeState, "/mission_bridge/change_state"),
+        "get_state": node.create_client(GetState, "/mission_bridge/get_state"),
+    }
+    try:
+        for name in ("plan", "execute"):
+            assert handles[name].wait_for_server(timeout_sec=60), _logs(out, f"no {name} server")
+        for name in ("change_state", "get_state"):
+            assert handles[name].wait_for_service(timeout_sec=30), _logs(out, f"no {name}")
+        yield handles
+    finally:
+        handles["fleet"].stop()
+        node.destroy_node()
+        codes = nodes.stop()
+        print(f"node exit codes: {codes}")
+
+
+def _logs(out: Path, what: str) -> str:
+    logs = sorted((out / "logs").glob("*.log"))
+    return what + "\n" + "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}" for p in logs)
+
+
+def _spin(node, future, timeout_s: float):
+    import rclpy
+
+    rclpy.spin_until_future_complete(node, future, timeout_sec=timeout_s)
+    assert future.done(), f"no answer within {timeout_s} s"
+    return future.result()
+
+
+def send_goal(graph, action: str, goal, timeout_s: float = 120.0):
+    """(accepted, result, feedback list, status)."""
+    feedback = []
+    handle = _spin(graph["node"], graph[action].send_goal_async(
+        goal, feedback_callback=lambda message: feedback.append(message.feedback)), 30.0)
+    if not handle.accepted:
+        return False, None, feedback, None
+    answer = _spin(graph["node"], handle.get_result_async(), timeout_s)
+    return True, answer.result, feedback, answer.status
+
+
+def bridge_state(graph) -> str:
+    from lifecycle_msgs.srv import GetState
+
+    return _spin(graph["node"], graph["get_state"].call_async(GetState.Request()), 10.0).current_state.label
+
+
+def transition(graph, transition_id: int) -> bool:
+    from lifecycle_msgs.srv import ChangeState
+
+    request = ChangeState.Request()
+    request.transition.id = transition_id
+    return _spin(graph["node"], graph["change_state"].call_async(request), 60.0).success
+
+
+def ensure_active(graph) -> None:
+    from lifecycle_msgs.msg import Transition
+
+    if graph["fleet"].vehicle is None:
+        graph["fleet"].start()
+    if bridge_state(graph) == "unconfigured":
+        assert transition(graph, Transition.TRANSITION_CONFIGURE), _logs(graph["out"], "configure")
+    if bridge_state(graph) == "inactive":
+        assert transition(graph, Transition.TRANSITION_ACTIVATE), _logs(graph["out"], "activate")
+    assert bridge_state(graph) == "active"
+
+
+def plan_goal(**fields):
+    from recon_interfaces.action import PlanAcquisition
+
+    return PlanAcquisition.Goal(planner=fields.pop("planner", "oblique"),
+                                predictor=fields.pop("predictor", "smith"), **fields)
+
+
+def mission_goal(views_msg, start: bool):
+    from recon_interfaces.action import ExecuteMission
+
+    return ExecuteMission.Goal(viewpoints=views_msg, start=start)
+
+
+@pytest.fixture(scope="module")
+def planned(graph):
+    """One oblique plan from the graph, shared by the mission tests."""
+    accepted, result, feedback, _ = send_goal(graph, "plan", plan_goal())
+    assert accepted
+    assert result.error_code == 0, result.message + _logs(graph["out"], "")
+    return result, feedback
+
+
+def test_bridge_lifecycle_transitions(graph):
+    from lifecycle_msgs.msg import Transition
+
+    graph["fleet"].stop()
+    assert bridge_state(graph) == "unconfigured"
+    empty = ViewSet(np.zeros((1, 3)) + [0, 0, 50], np.eye(3)[None], load_camera())
+    views_msg = _views_msg(empty)
+    assert not send_goal(graph, "execute", mission_goal(views_msg, False))[0], "unconfigured accepts"
+
+    started = time.monotonic()
+    assert not transition(graph, Transition.TRANSITION_CONFIGURE), "configured without a vehicle"
+    assert bridge_state(graph) == "unconfigured"
+    assert time.monotonic() - started < 2 * CONNECT_TIMEOUT_S + 5.0
+
+    graph["fleet"].start()
+    assert transition(graph, Transition.TRANSITION_CONFIGURE)
+    assert bridge_state(graph) == "inactive"
+    assert not send_goal(graph, "execute", mission_goal(views_msg, False))[0], "inactive accepts"
+    assert transition(graph, Transition.TRANSITION_ACTIVATE)
+    assert bridge_state(graph) == "active"
+    assert transition(graph, Transition.TRANSITION_DEACTIVATE)
+    assert transition(graph, Transition.TRANSITION_CLEANUP)
+    assert bridge_state(graph) == "unconfigured"
+    assert transition(graph, Transition.TRANSITION_CONFIGURE)
+    assert transition(graph, Transition.TRANSITION_ACTIVATE)
+    assert bridge_state(graph) == "active"
+
+
+def load_camera():
+    from recon_core.camera import CameraModel
+
+    return CameraModel.from_hfov(800, 600, 70.0)
+
+
+def _views_msg(views: ViewSet):
+    from recon_interfaces.msg import ViewpointArray
+
+    msg = ViewpointArray()
+    fill_viewpoints(msg, views)
+    msg.header.frame_id = "map"
+    return msg
+
+
+def test_plan_predict_and_fly_every_photo_position(graph, planned):
+    import rclpy
+    from sensor_msgs.msg import NavSatFix
+
+    ensure_active(graph)
+    plan, plan_feedback = planned
+    views = viewpoints_from_msg(plan.viewpoints)
+    assert len(views) >= 20
+    assert len(plan.path.poses) == len(views) + 2  # home, views, home
+    assert plan.mean_reconstructability > 0 and plan.planning_time_s > 0
+    assert plan_feedback and plan_feedback[-1].num_views == len(views)
+    assert plan_feedback[-1].mean_reconstructability == pytest.approx(plan.mean_reconstructability)
+
+    fixes = []
+    subscription = graph["node"].create_subscription(NavSatFix, "/mission_bridge/navsat",
+                                                     fixes.append, 10)
+    accepted, result, feedback, _ = send_goal(graph, "execute", mission_goal(plan.viewpoints, True),
+                                              timeout_s=240.0)
+    graph["node"].destroy_subscription(subscription)
+    assert accepted
+    assert result.error_code == 0, result.message + _logs(graph["out"], "")
+    assert result.photos_taken == len(views)
+    assert feedback and feedback[-1].current_item == len(views)
+    assert [f.current_item for f in feedback] == sorted(f.current_item for f in feedback)
+    rclpy.spin_once(graph["node"], timeout_sec=0.5)
+    assert fixes, "no telemetry on /mission_bridge/navsat"
+
+    photos = graph["fleet"].vehicle.photo_log
+    assert len(photos) == len(views)
+    origin = graph["scene"].origin
+    taken = geodetic_to_enu(np.array([[p["latitude_deg"], p["longitude_deg"], p["absolute_altitude_m"]]
+                                      for p in photos]), origin)
+    errors = np.linalg.norm(taken - views.positions, axis=1)
+    assert errors.max() < PHOTO_TOLERANCE_M, f"photo {errors.argmax()} is {errors.max():.2f} m off"
+    heading, pitch = optical_to_gimbal(views.rotations)
+    for photo, want_heading, want_pitch in zip(photos, heading, pitch, strict=True):
+        assert photo["gimbal_pitch_deg"] == pytest.approx(want_pitch, abs=0.01)
+        assert abs((photo["gimbal_yaw_deg"] - want_heading + 180) % 360 - 180) < 0.01
+
+
+def test_exported_plan_reads_back_as_the_uploaded_mission(graph, planned):
+    ensure_active(graph)
+    plan, _ = planned
+    accepted, result, _, _ = send_goal(graph, "execute", mission_goal(plan.viewpoints, False))
+    assert accepted and result.error_code == 0, result.message
+    assert "not started" in result.message
+    exported = graph["out"] / "mission" / "mission.plan"
+    imported = MissionClient("udpin://127.0.0.1:1").import_qgc_plan(exported)  # MAVSDK's importer
+    on_vehicle = [from_mavsdk_item(item) for item in graph["fleet"].vehicle.mission_items]
+    assert len(on_vehicle) > 3 * len(viewpoints_from_msg(plan.viewpoints))
+    assert mission_differences(on_vehicle, imported) == []
+
+
+def _unsafe(kind: str, views: ViewSet, scene) -> tuple[ViewSet, str]:
+    positions = views.positions.copy()
+    if kind == "inside a building":
+        mesh = scene.mesh
+        roofs = np.nonzero((mesh.face_normals[:, 2] > 0.9) & (mesh.triangles_center[:, 2] > 8.0))[0]
+        roof = mesh.triangles_center[roofs[np.argmax(mesh.area_faces[roofs])]]
+        positions[len(positions) // 2] = roof - [0.0, 0.0, 3.0]
+        return ViewSet(positions, views.rotations, views.camera), "inside the proxy"
+    if kind == "below the floor":
+        positions[1, 2] = 5.0
+        return ViewSet(positions, views.rotations, views.camera), "outside the altitude band"
+    positions[-1, :2] = [600.0, 0.0]  # the fence is a 400 m square around the origin
+    return ViewSet(positions, views.rotations, views.camera), "outside the geofence"
+
+
+@pytest.mark.parametrize("kind", ["inside a building", "below the floor", "outside the fence"])
+def test_unsafe_mission_is_rejected_before_upload(graph, planned, kind):
+    from recon_interfaces.action import ExecuteMission
+
+    ensure_active(graph)
+    views = viewpoints_from_msg(planned[0].viewpoints)
+    unsafe, reason = _unsafe(kind, views, graph["scene"])
+    before = graph["fleet"].vehicle.mission_items
+    photos_before = len(graph["fleet"].vehicle.photo_log)
+    accepted, result, _, _ = send_goal(graph, "execute", mission_goal(_views_msg(unsafe), True))
+    assert accepted
+    assert result.error_code == ExecuteMission.Result.VALIDATION_FAILED, result.message
+    assert reason in result.message and "before upload" in result.message
+    time.sleep(0.3)
+    after = graph["fleet"].vehicle.mission_items
+    assert mission_differences([from_mavsdk_item(i) for i in before],
+                               [from_mavsdk_item(i) for i in after]) == []
+    assert len(graph["fleet"].vehicle.photo_log) == photos_before
+
+
+def test_vehicle_killed_during_upload_gives_clear_error_then_bridge_recovers(graph, planned):
+    from recon_interfaces.action import ExecuteMission
+
+    ensure_active(graph)
+    fleet = graph["fleet"]
+    fleet.stop()
+    # The vehicle flies behind a relay (the radio) that kills it after 20 uploaded items.
+    with MavlinkRelay(graph["port"], cut_after_items=20, on_cut=fleet.stop) as relay:
+        fleet.start(port=relay.listen_port)
+        started = time.monotonic()
+        accepted, result, _, _ = send_goal(graph, "execute", mission_goal(planned[0].viewpoints, False))
+        elapsed = time.monotonic() - started
+    assert accepted and relay.cut.is_set(), "the link was never cut"
+    assert result.error_code in (ExecuteMission.Result.UPLOAD_FAILED, ExecuteMission.Result.LINK_LOST)
+    assert "upload failed" in result.message, result.message
+    assert elapsed < 30.0
+
+    returned = fleet.start()  # the vehicle comes back on its usual port
+    accepted, result, _, _ = send_goal(graph, "execute", mission_goal(planned[0].viewpoints, False))
+    assert accepted and result.error_code == 0, result.message + _logs(graph["out"], "")
+    exported = MissionClient("udpin://127.0.0.1:1").import_qgc_plan(graph["out"] / "mission" / "mission.plan")
+    assert mission_differences(exported, [from_mavsdk_item(i) for i in returned.mission_items]) == []
+
+
+def test_planning_cancel_takes_effect_within_one_second(graph):
+    from action_msgs.msg import GoalStatus
+
+    from recon_interfaces.action import PlanAcquisition
+
+    node = graph["node"]
+    # Dense overlaps: planning and scoring run for seconds, so the cancel lands mid-way.
+    goal = plan_goal(front_overlap=0.92, side_overlap=0.92, flight_altitude=30.0)
+    handle = _spin(node, graph["plan"].send_goal_async(goal), 30.0)
+    assert handle.accepted
+    time.sleep(0.5)
+    result_future = handle.get_result_async()
+    assert not result_future.done(), "planning finished before it could be canceled"
+    canceled_at = time.monotonic()
+    _spin(node, handle.cancel_goal_async(), 5.0)
+    answer = _spin(node, result_future, 10.0)
+    latency = time.monotonic() - canceled_at
+    assert answer.status == GoalStatus.STATUS_CANCELED
+    assert answer.result.error_code == PlanAcquisition.Result.CANCELED
+    assert latency < 1.0, f"cancel took {latency:.2f} s"
+    assert math.isfinite(answer.result.planning_time_s)

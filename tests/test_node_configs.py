@@ -1,0 +1,43 @@
+"""Every shipped parameters file names only parameters its node declares (a typo in a YAML
+file would otherwise be ignored silently by rclpy)."""
+
+import re
+from pathlib import Path
+
+import pytest
+import yaml
+from ros_helpers import REPO
+
+from recon_core.graph_launcher import NODE_MODULES
+
+DECLARATION = re.compile(r"""\bp\(\s*["'](\w+)["']""")
+
+
+def declared_parameters(node_name: str) -> set[str]:
+    module = NODE_MODULES[node_name]
+    source = (REPO / "src" / module.split(".")[0] / module.replace(".", "/")).with_suffix(".py")
+    return set(DECLARATION.findall(source.read_text()))
+
+
+def parameter_files() -> list[Path]:
+    return sorted(REPO.glob("src/*/config/*.yaml")) + [REPO / "config" / "graph.yaml"]
+
+
+@pytest.mark.parametrize("path", parameter_files(), ids=lambda p: str(p.relative_to(REPO)))
+def test_parameter_files_use_declared_names(path):
+    sections = yaml.safe_load(path.read_text())
+    checked = 0
+    for section, body in sections.items():
+        name = section.strip("/")
+        if name == "recon_graph":
+            continue
+        assert name in NODE_MODULES, f"{path}: unknown node section {section}"
+        unknown = set(body["ros__parameters"]) - declared_parameters(name)
+        assert not unknown, f"{path}: {name} does not declare {sorted(unknown)}"
+        checked += 1
+    assert checked >= 1
+
+
+def test_declarations_are_found():
+    assert {"mavlink_endpoint", "geofence", "autostart"} <= declared_parameters("mission_bridge")
+    assert {"source_path", "crop_size"} <= declared_parameters("proxy_builder")
