@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import socket
 import time
 from pathlib import Path
 
@@ -18,8 +19,13 @@ import numpy as np
 from recon_core.camera import CameraModel, ViewSet
 from recon_core.frames import gimbal_to_optical
 from recon_core.heuristics import smith_reconstructability
+from recon_core.mavlink_client import MissionClient
 from recon_core.meshes import load_scene
+from recon_core.mission import viewpoints_to_waypoints, waypoints_to_raw_items
+from recon_core.planning import PlanningContext, PlanRequest, plan_acquisition
+from recon_core.planning.oblique import ObliqueGridConfig
 from recon_core.sampling import sample_surface
+from recon_core.vehicle_sim import SimulatedVehicle
 from recon_core.visibility import RayCaster, VisibilityConfig, candidate_pairs, compute_visibility
 
 REPO = Path(__file__).resolve().parents[1]
@@ -106,6 +112,32 @@ def main() -> None:
                         "mean_views_per_point": float(counts.mean()),
                         "view_pairs": pairs, "seconds": smith_s,
                         "points_per_s": 20_000 / smith_s, "pairs_per_s": pairs / smith_s}
+
+    # 3. Oblique-grid planning of the same block (grid, safety checks, tour), in-process.
+    request = PlanRequest(camera=camera, grid=ObliqueGridConfig(flight_altitude=60.0,
+                                                                front_overlap=0.8, side_overlap=0.7))
+    context = PlanningContext(scene.mesh)
+    plan = plan_acquisition(context, request)
+    plan_s = best_of(lambda: plan_acquisition(context, request), repeats=2)
+    results["oblique_planning"] = {
+        "views": len(plan.views), "path_length_m": plan.path_length_m, "seconds": plan_s,
+        "tour_time_limit_s": request.tour.time_limit_s,
+        "note": "80 % front / 70 % side overlap at 60 m; includes the tour solver's time budget"}
+
+    # 4. MAVLink mission upload of that plan to the simulated vehicle over UDP loopback.
+    waypoints = viewpoints_to_waypoints(plan.views, scene.origin)
+    items = waypoints_to_raw_items(waypoints)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    with SimulatedVehicle(port, home=scene.origin) as _, \
+            MissionClient(f"udpin://127.0.0.1:{port}") as client:
+        client.connect()
+        upload_s = best_of(lambda: client.upload(items))
+    results["mission_upload"] = {"items": len(items), "seconds": upload_s,
+                                 "items_per_s": len(items) / upload_s,
+                                 "note": "MAVSDK mission_raw upload, ground station to the "
+                                         "simulated vehicle (MAVSDK server plugins), loopback"}
 
     out = REPO / "bench" / "results.json"
     out.write_text(json.dumps(results, indent=2))

@@ -35,8 +35,8 @@ CROP_SIZE = 80.0
 ALTITUDE = 45.0
 SPEEDUP = 40.0
 CONNECT_TIMEOUT_S = 2.0
-PHOTO_TOLERANCE_M = 1.5
-"""The waypoints' acceptance radius is 1 m; the vehicle fires the photo on arrival."""
+PHOTO_TOLERANCE_M = 0.1
+"""The vehicle settles onto each waypoint during its 1 s hold, before the photo fires."""
 
 
 def free_udp_port() -> int:
@@ -332,7 +332,7 @@ def test_vehicle_killed_during_upload_gives_clear_error_then_bridge_recovers(gra
         accepted, result, _, _ = send_goal(graph, "execute", mission_goal(planned[0].viewpoints, False))
         elapsed = time.monotonic() - started
     assert accepted and relay.cut.is_set(), "the link was never cut"
-    assert result.error_code in (ExecuteMission.Result.UPLOAD_FAILED, ExecuteMission.Result.LINK_LOST)
+    assert result.error_code == ExecuteMission.Result.UPLOAD_FAILED
     assert "upload failed" in result.message, result.message
     assert elapsed < 30.0
 

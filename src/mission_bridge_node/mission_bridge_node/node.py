@@ -268,6 +268,9 @@ class MissionBridgeNode(LifecycleNode):
                         self.origin, self.speed, self.firmware)
         try:
             client = self._connected_client()
+        except LinkError as error:
+            return self._fail(goal_handle, Result.NOT_CONNECTED, f"no vehicle to upload to: {error}")
+        try:
             # An armed vehicle still in mission mode would fly a new mission on upload: hold it
             # first, so that only goal.start ever starts one.
             if client.is_armed() and not client.hold():
@@ -276,8 +279,7 @@ class MissionBridgeNode(LifecycleNode):
                                   "its mission")
             client.upload(items)
         except MavlinkClientError as error:
-            code = Result.LINK_LOST if isinstance(error, LinkError) else Result.UPLOAD_FAILED
-            return self._fail(goal_handle, code, f"upload failed: {error}")
+            return self._fail(goal_handle, Result.UPLOAD_FAILED, f"upload failed: {error}")
         self.get_logger().info(f"uploaded {len(views)} viewpoints ({len(items)} items)")
         if not goal_handle.request.start:
             goal_handle.succeed()

@@ -76,8 +76,9 @@ class SimulatedVehicle:
 
     Waypoints are flown in straight lines at ``speed_m_s`` horizontally (DO_CHANGE_SPEED items
     change it) and at most ``climb_rate_m_s`` vertically; a waypoint counts as reached within
-    its acceptance radius (param2) and is then held for its hold time (param1). Simulated time
-    runs ``speedup`` times faster than the wall clock, stepped at ``rate_hz``.
+    its acceptance radius (param2), then held for its hold time (param1) while the vehicle settles
+    onto the waypoint itself, and only then do the following action items (gimbal, photo) run.
+    Simulated time runs ``speedup`` times faster than the wall clock, stepped at ``rate_hz``.
     """
 
     def __init__(
@@ -301,6 +302,8 @@ class SimulatedVehicle:
                     time_left_s = remaining
                     self._hold_left_s = max(item.param1, 0.0) if item.command == MAV_CMD_NAV_WAYPOINT else 0.0
                 held_s = min(self._hold_left_s, time_left_s)
+                # Like PX4's position hold, settle onto the waypoint itself while holding.
+                self._move_towards(target, 0.0, held_s)
                 self._hold_left_s -= held_s
                 time_left_s -= held_s
                 if self._hold_left_s > 0:

@@ -48,3 +48,43 @@ def test_predict_reports_bad_input(tmp_path):
     done = run_cli("predict", "--proxy", tmp_path / "box.ply", "--views", tmp_path / "v.json",
                    "--points", tmp_path / "bad.npy", "--out", tmp_path / "o.json")
     assert done.returncode == 2 and "N x 6" in done.stderr
+
+
+def test_plan_writes_every_export_of_a_safe_plan(tmp_path):
+    from recon_core.mavlink_client import MissionClient
+    from recon_core.mission import mission_item_count
+    from recon_core.views_io import load_views
+
+    scene = trimesh.util.concatenate([
+        trimesh.creation.box((120, 120, 1)).apply_translation([0, 0, -0.5]),
+        trimesh.creation.box((20, 20, 45)).apply_translation([0, 0, 22.5])])
+    scene.export(tmp_path / "proxy.ply")
+    out = tmp_path / "plan"
+    done = run_cli("plan", "--proxy", tmp_path / "proxy.ply", "--planner", "oblique",
+                   "--altitude", 50, "--front-overlap", 0.6, "--side-overlap", 0.5,
+                   "--min-distance", 10, "--spacing", 4, "--tour-time", 0.2, "--out", out)
+    assert done.returncode == 0, done.stderr
+    for name in ("plan.json", "mission.plan", "path.kml", "colmap/images.txt", "viewpoints.csv",
+                 "plan.png", "summary.json"):
+        assert (out / name).is_file(), name
+    views = load_views(out / "plan.json")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["views"] == len(views) > 0
+    assert summary["mean_reconstructability"] > 0
+    # Nothing within 10 m of the 45 m tower: the grid at 50 m passes over it.
+    tower = trimesh.creation.box((20, 20, 45)).apply_translation([0, 0, 22.5])
+    assert trimesh.proximity.ProximityQuery(tower).on_surface(views.positions)[1].min() >= 10.0
+    assert summary["dropped_unsafe"] > 0
+    items = MissionClient("udpin://127.0.0.1:1").import_qgc_plan(out / "mission.plan")
+    assert len(items) == mission_item_count(len(views))
+
+
+def test_plan_reports_bad_input(tmp_path):
+    trimesh.creation.box((10, 10, 10)).export(tmp_path / "box.ply")
+    done = run_cli("plan", "--proxy", tmp_path / "box.ply", "--planner", "nope", "--out", tmp_path / "o")
+    assert done.returncode == 2 and "invalid choice: 'nope'" in done.stderr
+    done = run_cli("plan", "--proxy", tmp_path / "missing.ply", "--out", tmp_path / "o")
+    assert done.returncode == 2 and "missing.ply" in done.stderr
+    done = run_cli("plan", "--proxy", tmp_path / "box.ply", "--min-altitude", 100, "--max-altitude", 50,
+                   "--out", tmp_path / "o")
+    assert done.returncode == 2 and "altitude band" in done.stderr

@@ -108,7 +108,7 @@ def test_mission_is_flown_and_photos_fire_at_the_waypoints(vehicle, client):
     assert [photo["time_s"] for photo in photos] == sorted(photo["time_s"] for photo in photos)
     for photo, waypoint in zip(photos, waypoints, strict=True):
         assert distance_m(photo["latitude_deg"], photo["longitude_deg"], photo["relative_altitude_m"],
-                          waypoint) < 2.0
+                          waypoint) < 0.1
         assert photo["gimbal_pitch_deg"] == pytest.approx(waypoint.gimbal_pitch_deg, abs=1e-3)
         assert angle_difference_deg(photo["gimbal_yaw_deg"], waypoint.gimbal_yaw_deg) < 1e-3
 
@@ -211,4 +211,4 @@ def test_command_line_simulator_writes_its_photo_log(port, tmp_path):
     assert len(photos) == len(waypoints)
     for photo, waypoint in zip(photos, waypoints, strict=True):
         assert distance_m(photo["latitude_deg"], photo["longitude_deg"], photo["relative_altitude_m"],
-                          waypoint) < 2.0
+                          waypoint) < 0.1
