@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from recon_core.camera import CameraModel, ViewSet
+from recon_core.data import DEN_HAAG
 from recon_core.frames import gimbal_to_optical
 from recon_core.heuristics import smith_reconstructability
 from recon_core.mavlink_client import MissionClient
@@ -29,8 +30,6 @@ from recon_core.vehicle_sim import SimulatedVehicle
 from recon_core.visibility import RayCaster, VisibilityConfig, candidate_pairs, compute_visibility
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("RECON_SHARED", REPO.parent / "shared"))
-DEN_HAAG = SHARED / "data" / "DenHaag_01.city.json.zip"
 
 
 def grid_views(spacing: float, altitude: float, extent: float, camera: CameraModel) -> ViewSet:

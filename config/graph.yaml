@@ -11,7 +11,8 @@
 /proxy_builder:
   ros__parameters:
     source: file
-    source_path: ../shared/data/DenHaag_01.city.json.zip
+    # The bundled Den Haag model (recon_core/data); any mesh, CityJSON or GeoJSON file works.
+    source_path: src/recon_core/recon_core/data/DenHaag_01.city.json.zip
     crop_size: 200.0
     sample_spacing: 2.0
 

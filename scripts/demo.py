@@ -24,7 +24,6 @@ import numpy as np
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_SCENE = REPO.parent / "shared" / "data" / "DenHaag_01.city.json.zip"
 
 
 def free_udp_port() -> int:
@@ -238,7 +237,8 @@ Files: `mission/` (plan.json, mission.plan, path.kml, colmap/, viewpoints.csv),
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scene", type=Path, default=DEFAULT_SCENE)
+    parser.add_argument("--scene", type=Path, default=None,
+                        help="scene file (default: the bundled Den Haag CityJSON model)")
     parser.add_argument("--crop-size", type=float, default=200.0)
     parser.add_argument("--altitude", type=float, default=60.0)
     parser.add_argument("--front-overlap", type=float, default=0.7)
@@ -251,6 +251,10 @@ def main(argv=None) -> int:
     parser.add_argument("--timeout-s", type=float, default=600.0)
     parser.add_argument("--out", type=Path, default=REPO / "out" / "demo")
     args = parser.parse_args(argv)
+    if args.scene is None:
+        from recon_core.data import DEN_HAAG
+
+        args.scene = DEN_HAAG
     summary = run(args)
     print(f"[demo] {summary['photos']['logged']} photos, max position error "
           f"{summary['photos']['max_position_error_m']:.2f} m")

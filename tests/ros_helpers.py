@@ -1,6 +1,5 @@
 """Helpers for cross-process tests: node processes, waiting with useful failure output."""
 
-import os
 import subprocess
 import sys
 import time
@@ -8,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
+from recon_core.data import DEN_HAAG  # noqa: F401  (re-exported for the tests)
+
 REPO = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("RECON_SHARED", REPO.parent / "shared"))
-DEN_HAAG = SHARED / "data" / "DenHaag_01.city.json.zip"
 
 
 class NodeProcess:

@@ -1,11 +1,8 @@
-import os
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[3]
-SHARED = Path(os.environ.get("RECON_SHARED", REPO.parent / "shared"))
-DEN_HAAG = SHARED / "data" / "DenHaag_01.city.json.zip"
+from recon_core.data import DEN_HAAG
 
 
 @pytest.fixture(scope="session")
