@@ -24,7 +24,8 @@ lint: bootstrap
 	$(VENV)/bin/ruff check src tests bench scripts launch
 
 lock: bootstrap
-	$(PY) -m pip freeze --exclude-editable | sort -f > constraints.txt
+	{ echo "# Full resolved set used by CI (pip freeze); regenerate with \`make lock\` after changing requirements.txt."; \
+	  $(PY) -m pip freeze --exclude-editable | grep -v -e '^recon_interfaces==' -e ' @ file:' | sort -f; } > constraints.txt
 
 clean:
 	rm -rf $(VENV) build out .pytest_cache

@@ -65,6 +65,53 @@ def machine() -> dict:
             "numpy": np.__version__, "platform": platform.platform()}
 
 
+def bench_simulation() -> dict:
+    """Images/hour of the renderer at 800 x 600, and stage times of a full flight (render,
+    SIFT, matching, triangulation, bundle adjustment, dense stereo, evaluation, labels)."""
+    import dataclasses
+    import tempfile
+
+    from recon_core.sim import dataset
+    from recon_core.sim.render import Renderer
+    from recon_core.sim.scenes import generate_scene
+    from recon_core.sim.trajectories import TrajectorySpec, make_trajectory
+
+    camera = CameraModel.from_hfov(800, 600, 70.0)
+    scene = generate_scene("residential", 0, 120.0)
+    views = make_trajectory(scene, camera, TrajectorySpec("bench", "oblique", altitude=50.0,
+                                                          front_overlap=0.6, side_overlap=0.6,
+                                                          margin_m=10.0))
+    views = views.subset(np.linspace(0, len(views) - 1, 30).astype(int))
+    renderer = Renderer(scene)
+    rng = np.random.default_rng(0)
+    started = time.perf_counter()
+    for position, rotation in zip(views.positions, views.rotations, strict=True):
+        renderer.render(position, rotation, camera, rng)
+    render_s = (time.perf_counter() - started) / len(views)
+
+    config = dataclasses.replace(
+        dataset.PRESETS["tiny"](), scenes=[dataset.SceneSpec("residential_bench", "residential", 0, 80.0)],
+        trajectories=[TrajectorySpec("oblique", "oblique", altitude=45.0, front_overlap=0.7,
+                                     side_overlap=0.6, margin_m=5.0)],
+        proxy_levels=("fine", "box"), image_width=640, image_height=480, sample_spacing=1.0)
+    with tempfile.TemporaryDirectory() as tmp:
+        started = time.perf_counter()
+        manifest = dataset.generate(config, Path(tmp))
+        total_s = time.perf_counter() - started
+        timings = json.loads((Path(tmp) / "flights/residential_bench/oblique/timings.json").read_text())
+    images = int(timings["images"])
+    labelled = sum(entry["labelled_points"] for entry in manifest["samples"])
+    return {
+        "render_800x600_s_per_image": render_s, "render_images_per_hour": 3600.0 / render_s,
+        "flight": {"scene": "residential, 80 m", "images": images, "resolution": "640x480",
+                   "total_s": total_s, "stage_s": timings,
+                   "images_per_hour_end_to_end": 3600.0 * images / total_s,
+                   "labelled_points": labelled,
+                   "labelled_points_per_hour": 3600.0 * labelled / total_s},
+        "note": "one process; stage_s from the flight's timings.json (reconstruct_* are its parts)",
+    }
+
+
 def main() -> None:
     scene = load_scene(DEN_HAAG, crop_size=300.0)
     camera = CameraModel.from_hfov(800, 600, 70.0)
@@ -137,6 +184,9 @@ def main() -> None:
                                  "items_per_s": len(items) / upload_s,
                                  "note": "MAVSDK mission_raw upload, ground station to the "
                                          "simulated vehicle (MAVSDK server plugins), loopback"}
+
+    # 5. Simulation lab: rendering alone, then one flight through the whole chain.
+    results["simulation"] = bench_simulation()
 
     out = REPO / "bench" / "results.json"
     out.write_text(json.dumps(results, indent=2))

@@ -128,6 +128,32 @@ def cmd_vehicle_sim(args: argparse.Namespace) -> int:
     return vehicle_sim.main(args.simulator_args, prog="recon vehicle-sim")
 
 
+def cmd_sim_generate(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from recon_core.sim import dataset
+
+    if args.config:
+        config = dataset.config_from_json(args.config)
+    else:
+        config = dataset.PRESETS[args.preset]()
+    if args.scene_file:
+        name = Path(args.scene_file).name.split(".")[0].lower()
+        config = dataclasses.replace(config, scenes=[dataset.SceneSpec(
+            name, "cityjson", path=str(Path(args.scene_file).resolve()), crop_size=args.crop_size)])
+    manifest = dataset.generate(config, args.out, workers=args.workers, ray_address=args.ray)
+    print(f"{len(manifest['samples'])} sample files in {args.out} "
+          f"({manifest['seconds'] / 60:.1f} min); manifest: {args.out / 'manifest.json'}")
+    return 0
+
+
+def cmd_sim_report(args: argparse.Namespace) -> int:
+    from recon_core.sim.report import report
+
+    print(f"report written to {report(args.directory)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="recon", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -186,6 +212,25 @@ def build_parser() -> argparse.ArgumentParser:
                        help="ROS_DOMAIN_ID (overrides the file)")
     graph.add_argument("--log-dir", type=Path, default=None, help="per-node log directory")
     graph.set_defaults(run=cmd_graph)
+
+    sim = commands.add_parser("sim", help="simulation lab: rendered flights, photogrammetry, labels")
+    sim_commands = sim.add_subparsers(dest="sim_command", required=True)
+    generate = sim_commands.add_parser("generate", help="generate (or resume) a labelled dataset")
+    source = generate.add_mutually_exclusive_group()
+    source.add_argument("--config", type=Path, help='JSON config: {"preset": NAME, ...overrides}')
+    source.add_argument("--preset", default="tiny", choices=["tiny", "default"])
+    generate.add_argument("--scene-file", type=Path,
+                          help="use this CityJSON model as the only scene (with the preset's flights)")
+    generate.add_argument("--crop-size", type=float, default=None,
+                          help="centred square crop of --scene-file (m)")
+    generate.add_argument("--workers", type=int, default=1, help="local worker processes")
+    generate.add_argument("--ray", default=None, metavar="ADDRESS",
+                          help="run the jobs on this Ray cluster (e.g. auto or ray://host:10001)")
+    generate.add_argument("--out", type=Path, required=True)
+    generate.set_defaults(run=cmd_sim_generate)
+    report_parser = sim_commands.add_parser("report", help="plots of a generated dataset")
+    report_parser.add_argument("directory", type=Path)
+    report_parser.set_defaults(run=cmd_sim_report)
 
     simulator = commands.add_parser(
         "vehicle-sim", add_help=False,

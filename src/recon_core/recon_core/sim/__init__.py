@@ -1,0 +1,1 @@
+"""Simulation lab: procedural ground-truth scenes, proxies, rendering and textures."""

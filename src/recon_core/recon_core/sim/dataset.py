@@ -1,0 +1,449 @@
+"""`recon sim generate`: scenes x trajectories -> rendered flights -> real reconstructions ->
+ground truth -> one labelled sample file per (scene, proxy level, trajectory).
+
+Work is split into independent *flight jobs* (one scene, one trajectory): render, reconstruct,
+evaluate, then label the sample points of every proxy level. A scene's proxies (the Inter one
+needs its own rapid pre-flight reconstruction) are built once by a *scene job* first. Every
+stage writes its outputs before the next starts and is skipped when they exist, so an
+interrupted run resumes where it stopped. Jobs run sequentially, on local processes
+(``workers``) or on a Ray cluster (``ray_address``): the same functions either way.
+
+Layout of the output directory::
+
+    manifest.json                  config, versions, one entry per sample file, checksums
+    logs/generate.log
+    scenes/<scene>/scene.ply, materials.npy, truth_samples.npz, proxy_<level>.ply
+    flights/<scene>/<trajectory>/images/*.png, views.json, recorded.json, recon/, truth.npz
+    samples/<scene>__<level>__<trajectory>.npz
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import time
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import trimesh
+from tqdm import tqdm
+
+from recon_core.camera import CameraModel, ViewSet
+from recon_core.heuristics import smith_reconstructability
+from recon_core.sampling import sample_surface
+from recon_core.sim.labels import accuracy_target, completeness_target, evaluate
+from recon_core.sim.proxies import make_proxy, proxy_from_points
+from recon_core.sim.reconstruct import Reconstruction, ReconstructionConfig, reconstruct
+from recon_core.sim.render import (
+    IMAGE_DEGRADATION_PRESETS,
+    POSE_NOISE_PRESETS,
+    RenderConfig,
+    Renderer,
+    perturb_poses,
+)
+from recon_core.sim.scenes import SimScene, generate_scene, scene_from_cityjson
+from recon_core.sim.trajectories import TrajectorySpec, make_trajectory
+from recon_core.views_io import load_views, save_views
+from recon_core.visibility import RayCaster, VisibilityConfig, compute_visibility
+
+log = logging.getLogger("recon.sim")
+FORMAT_VERSION = 1
+
+
+@dataclass
+class SceneSpec:
+    """One scene of a dataset."""
+
+    name: str
+    family: str
+    """A procedural family (recon_core.sim.scenes.FAMILIES) or "cityjson"."""
+    seed: int = 0
+    size_m: float = 120.0
+    """Side of a procedural scene's square (m)."""
+    path: str | None = None
+    """CityJSON file, for family "cityjson"."""
+    crop_size: float | None = None
+    """Centred square crop of a CityJSON model (m)."""
+
+
+@dataclass
+class SimConfig:
+    """What a dataset contains and how it is made."""
+
+    scenes: list[SceneSpec]
+    trajectories: list[TrajectorySpec]
+    proxy_levels: tuple[str, ...] = ("fine", "inter", "coarse", "box")
+    image_width: int = 800
+    image_height: int = 600
+    hfov_deg: float = 70.0
+    pose_noise: str = "gnss"
+    """A key of POSE_NOISE_PRESETS: none, rtk, gnss."""
+    image_degradation: str = "camera"
+    """A key of IMAGE_DEGRADATION_PRESETS: none, camera."""
+    sample_spacing: float = 1.0
+    """Spacing of the proxy sample points that get labels (m)."""
+    truth_spacing: float = 0.25
+    """Spacing of the true-surface samples that completeness is measured on (m)."""
+    completeness_threshold: float = 0.1
+    """A true sample is reconstructed when a point lies within this distance (m)."""
+    max_range: float = 120.0
+    """Visibility range for the incidence and the baselines (m)."""
+    max_evaluated_points: int = 400_000
+    """Reconstructed points evaluated per flight (a seeded random subset beyond this)."""
+    test_families: tuple[str, ...] = ("industrial",)
+    """Families held out for testing: their samples are marked split = "test"."""
+    preflight: TrajectorySpec = field(default_factory=lambda: TrajectorySpec(
+        "preflight", "oblique", altitude=80.0, front_overlap=0.5, side_overlap=0.5))
+    """The rapid pre-flight reconstructed into the Inter proxy."""
+    reconstruction: ReconstructionConfig = field(default_factory=ReconstructionConfig)
+    seed: int = 0
+
+    @property
+    def camera(self) -> CameraModel:
+        return CameraModel.from_hfov(self.image_width, self.image_height, self.hfov_deg)
+
+
+def _tiny() -> SimConfig:
+    return SimConfig(
+        scenes=[SceneSpec("residential_0", "residential", seed=0, size_m=60.0)],
+        trajectories=[TrajectorySpec("nadir", "nadir", altitude=40.0, front_overlap=0.6,
+                                     side_overlap=0.5),
+                      TrajectorySpec("oblique", "oblique", altitude=40.0, front_overlap=0.6,
+                                     side_overlap=0.5, margin_m=5.0)],
+        proxy_levels=("fine", "inter", "box"), image_width=400, image_height=300,
+        sample_spacing=2.0, truth_spacing=0.5, max_range=100.0, test_families=(),
+        preflight=TrajectorySpec("preflight", "oblique", altitude=60.0, front_overlap=0.5,
+                                 side_overlap=0.5, margin_m=5.0))
+
+
+def _default() -> SimConfig:
+    """About 8,000 images at 640 x 480: 8 procedural scenes (2 per family, industrial held out)
+    and a Den Haag block, each flown 4 ways plus the Inter pre-flight."""
+    from recon_core.data import DEN_HAAG
+
+    families = ("downtown", "residential", "campus", "industrial")
+    scenes = [SceneSpec(f"{family}_{seed}", family, seed=seed, size_m=100.0)
+              for family in families for seed in range(2)]
+    scenes.append(SceneSpec("denhaag_0", "cityjson", path=str(DEN_HAAG), crop_size=100.0))
+    trajectories = [
+        TrajectorySpec("oblique70", "oblique", altitude=60.0, front_overlap=0.7, side_overlap=0.7,
+                       margin_m=10.0),
+        TrajectorySpec("oblique90", "oblique", altitude=90.0, front_overlap=0.9, side_overlap=0.7,
+                       margin_m=10.0),
+        TrajectorySpec("orbit", "orbit", altitude=45.0, orbit_views=36, orbit_rings=2),
+        TrajectorySpec("perturbed", "perturbed", altitude=60.0, front_overlap=0.7,
+                       side_overlap=0.7, margin_m=10.0, seed=1),
+    ]
+    preflight = TrajectorySpec("preflight", "oblique", altitude=90.0, front_overlap=0.5,
+                               side_overlap=0.5, margin_m=10.0)
+    return SimConfig(scenes=scenes, trajectories=trajectories, image_width=640, image_height=480,
+                     preflight=preflight)
+
+
+PRESETS: dict[str, Callable[[], SimConfig]] = {"tiny": _tiny, "default": _default}
+"""Named dataset configurations: ``tiny`` runs in CI, ``default`` is the training set."""
+
+
+def config_from_json(path: Path) -> SimConfig:
+    """A SimConfig from JSON: {"preset": name, ...overrides} or every field spelled out."""
+    data = json.loads(Path(path).read_text(encoding="utf-8"))
+    base = dataclasses.asdict(PRESETS[data.pop("preset")]()) if "preset" in data else {}
+    base.update(data)
+    return _config_from_dict(base)
+
+
+def _config_from_dict(data: dict) -> SimConfig:
+    data = dict(data)
+    data["scenes"] = [SceneSpec(**s) for s in data["scenes"]]
+    data["trajectories"] = [TrajectorySpec(**t) for t in data["trajectories"]]
+    if "preflight" in data:
+        data["preflight"] = TrajectorySpec(**data["preflight"])
+    if "reconstruction" in data:
+        data["reconstruction"] = ReconstructionConfig(**data["reconstruction"])
+    data["proxy_levels"] = tuple(data.get("proxy_levels", SimConfig.proxy_levels))
+    data["test_families"] = tuple(data.get("test_families", ()))
+    return SimConfig(**data)
+
+
+# --- scenes ------------------------------------------------------------------------------------
+
+def load_sim_scene(spec: SceneSpec) -> SimScene:
+    if spec.family == "cityjson":
+        if not spec.path:
+            raise ValueError(f"scene {spec.name}: family cityjson needs a path")
+        scene = scene_from_cityjson(spec.path, crop_size=spec.crop_size)
+        return dataclasses.replace(scene, name=spec.name)
+    return dataclasses.replace(generate_scene(spec.family, spec.seed, spec.size_m), name=spec.name)
+
+
+def _scene_dir(out: Path, spec: SceneSpec) -> Path:
+    return out / "scenes" / spec.name
+
+
+def build_scene(out: Path, spec: SceneSpec, config: SimConfig) -> None:
+    """The true scene, its true-surface samples and its proxies (Inter from a pre-flight)."""
+    directory = _scene_dir(out, spec)
+    directory.mkdir(parents=True, exist_ok=True)
+    scene = load_sim_scene(spec)
+    if not (directory / "scene.ply").exists():
+        np.save(directory / "materials.npy", scene.face_material)
+        scene.mesh.export(directory / "scene.ply")
+    if not (directory / "truth_samples.npz").exists():
+        truth = sample_surface(scene.mesh, config.truth_spacing, seed=config.seed)
+        np.savez_compressed(directory / "truth_samples.npz", positions=truth.positions,
+                            normals=truth.normals, faces=truth.face_index)
+    for level in config.proxy_levels:
+        target = directory / f"proxy_{level}.ply"
+        if target.exists():
+            continue
+        if level == "inter":
+            proxy = _inter_proxy(out, scene, config)
+        else:
+            proxy = make_proxy(scene, level, seed=config.seed)
+        proxy.export(target)
+        log.info("scene %s: proxy %s with %d faces", spec.name, level, len(proxy.faces))
+
+
+def _inter_proxy(out: Path, scene: SimScene, config: SimConfig) -> trimesh.Trimesh:
+    """Mesh of the reconstruction of a rapid, sparse oblique pre-flight (paper: Inter)."""
+    flight = out / "flights" / scene.name / config.preflight.name
+    reconstruction = fly_and_reconstruct(flight, scene, config.preflight, config)
+    points = reconstruction.dense_points if len(reconstruction.dense_points) else \
+        reconstruction.sparse_points
+    return proxy_from_points(points[inside_extent(points, scene.extent)], ground_z=scene.ground_z)
+
+
+# --- flights -----------------------------------------------------------------------------------
+
+def fly_and_reconstruct(directory: Path, scene: SimScene, spec: TrajectorySpec, config: SimConfig):
+    """Render the trajectory (resuming per image), then reconstruct it (once)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    camera = config.camera
+    views_path, recorded_path = directory / "views.json", directory / "recorded.json"
+    if views_path.exists():
+        views = load_views(views_path)
+        recorded = load_views(recorded_path)
+    else:
+        views = make_trajectory(scene, camera, spec)
+        rng = np.random.default_rng([config.seed, spec.seed, 7])
+        recorded = perturb_poses(views, POSE_NOISE_PRESETS[config.pose_noise], rng)
+        save_views(recorded_path, recorded, kind="recorded", pose_noise=config.pose_noise)
+        save_views(views_path, views, kind="true", trajectory=dataclasses.asdict(spec))
+        views, recorded = load_views(views_path), load_views(recorded_path)  # as a resume sees them
+    started = time.perf_counter()
+    images, rendered = render_flight(directory / "images", scene, views, config)
+    if rendered:
+        record_stage_time(directory, "render", time.perf_counter() - started, images=rendered)
+    recon_dir = directory / "recon"
+    if (recon_dir / "reconstruction.npz").exists():
+        return load_reconstruction(recon_dir, recorded.camera)
+    started = time.perf_counter()
+    reconstruction = reconstruct(images, recorded, recon_dir, config.reconstruction)
+    save_reconstruction(recon_dir, reconstruction)
+    record_stage_time(directory, "reconstruct", time.perf_counter() - started, **{
+        f"reconstruct_{stage}": seconds for stage, seconds in reconstruction.timings.items()})
+    log.info("%s: reconstructed %d images -> %d sparse, %d dense points in %.0f s", directory,
+             len(images), len(reconstruction.sparse_points), len(reconstruction.dense_points),
+             time.perf_counter() - started)
+    return reconstruction
+
+
+def save_reconstruction(directory: Path, reconstruction: Reconstruction) -> None:
+    """reconstruction.npz (arrays) and reconstruction.json (timings, stats); the npz last, as
+    the marker that the stage is done."""
+    (directory / "reconstruction.json").write_text(json.dumps(
+        {"timings": reconstruction.timings, "stats": reconstruction.stats}, indent=1, default=float))
+    partial = directory / "reconstruction.partial.npz"
+    np.savez_compressed(partial, sparse_points=reconstruction.sparse_points,
+                        sparse_track_length=reconstruction.sparse_track_length,
+                        sparse_reprojection_error=reconstruction.sparse_reprojection_error,
+                        dense_points=reconstruction.dense_points,
+                        view_positions=reconstruction.views.positions,
+                        view_rotations=reconstruction.views.rotations,
+                        registered=reconstruction.registered)
+    partial.rename(directory / "reconstruction.npz")
+
+
+def load_reconstruction(directory: Path, camera: CameraModel) -> Reconstruction:
+    meta = json.loads((directory / "reconstruction.json").read_text())
+    with np.load(directory / "reconstruction.npz") as data:
+        return Reconstruction(
+            data["sparse_points"], data["sparse_track_length"], data["sparse_reprojection_error"],
+            data["dense_points"], ViewSet(data["view_positions"], data["view_rotations"], camera),
+            data["registered"], meta["timings"], meta["stats"])
+
+
+def record_stage_time(flight: Path, stage: str, seconds: float, **extra) -> None:
+    """Add one stage's wall time to the flight's timings.json (what make bench and the README
+    quote)."""
+    path = flight / "timings.json"
+    timings = json.loads(path.read_text()) if path.exists() else {}
+    timings[stage] = timings.get(stage, 0.0) + seconds
+    timings.update(extra)
+    path.write_text(json.dumps(timings, indent=1))
+
+
+def render_flight(directory: Path, scene: SimScene, views: ViewSet, config: SimConfig
+                  ) -> tuple[list[Path], int]:
+    """Images at the true poses, and how many were rendered now (existing ones are kept)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    paths = [directory / f"{index:05d}.png" for index in range(len(views))]
+    todo = [i for i, path in enumerate(paths) if not path.exists()]
+    if todo:
+        render_config = RenderConfig(degradation=IMAGE_DEGRADATION_PRESETS[config.image_degradation],
+                                     texture_seed=config.seed)
+        renderer = Renderer(scene, render_config)
+        for index in tqdm(todo, desc=f"render {scene.name}/{directory.parent.name}", leave=False):
+            rng = np.random.default_rng([config.seed, index, 11])
+            image = renderer.render(views.positions[index], views.rotations[index], views.camera, rng)
+            cv2.imwrite(str(paths[index]), cv2.cvtColor(image.image, cv2.COLOR_RGB2BGR))
+    return paths, len(todo)
+
+
+def label_flight(out: Path, scene_spec: SceneSpec, spec: TrajectorySpec, config: SimConfig) -> list[dict]:
+    """Everything for one (scene, trajectory): reconstruct, evaluate, label every proxy level."""
+    scene = load_sim_scene(scene_spec)
+    flight = out / "flights" / scene.name / spec.name
+    reconstruction = fly_and_reconstruct(flight, scene, spec, config)
+    views = load_views(flight / "views.json")
+    truth_file = np.load(_scene_dir(out, scene_spec) / "truth_samples.npz")
+    truth_path = flight / "truth.npz"
+    points = reconstruction.dense_points if len(reconstruction.dense_points) else \
+        reconstruction.sparse_points
+    points = points[inside_extent(points, scene.extent)]  # the ground beyond is not the scene
+    if len(points) > config.max_evaluated_points:  # exact point-to-surface distance: ~40k points/s
+        keep = np.random.default_rng(config.seed).choice(len(points), config.max_evaluated_points,
+                                                         replace=False)
+        points = points[np.sort(keep)]
+    if truth_path.exists():
+        stored = np.load(truth_path)
+        points, accuracy, completeness = stored["points"], stored["accuracy"], stored["completeness"]
+    else:
+        started = time.perf_counter()
+        truth = evaluate(points, scene.mesh, truth_file["positions"], config.completeness_threshold)
+        accuracy, completeness = truth.accuracy_m, truth.completeness_m
+        np.savez_compressed(truth_path, points=points, accuracy=accuracy, completeness=completeness)
+        record_stage_time(flight, "evaluate", time.perf_counter() - started, evaluated_points=len(points))
+    entries = []
+    for level in config.proxy_levels:
+        target = out / "samples" / f"{scene.name}__{level}__{spec.name}.npz"
+        if not target.exists():
+            started = time.perf_counter()
+            proxy = trimesh.load(_scene_dir(out, scene_spec) / f"proxy_{level}.ply", force="mesh")
+            _write_samples(target, proxy, views, points, accuracy, truth_file["positions"],
+                           completeness, flight, config)
+            record_stage_time(flight, "label", time.perf_counter() - started)
+        entries.append(_manifest_entry(out, target, scene_spec, level, spec, config))
+    return entries
+
+
+def inside_extent(points: np.ndarray, extent) -> np.ndarray:
+    """Mask of points whose x, y lie in the scene's (xmin, ymin, xmax, ymax)."""
+    xmin, ymin, xmax, ymax = extent
+    return ((points[:, 0] >= xmin) & (points[:, 0] <= xmax)
+            & (points[:, 1] >= ymin) & (points[:, 1] <= ymax))
+
+
+def _write_samples(target: Path, proxy: trimesh.Trimesh, views: ViewSet, points: np.ndarray,
+                   accuracy: np.ndarray, truth_positions: np.ndarray, completeness: np.ndarray,
+                   flight: Path, config: SimConfig) -> None:
+    samples = sample_surface(proxy, config.sample_spacing, seed=config.seed)
+    visibility = compute_visibility(samples.positions, samples.normals, views, RayCaster(proxy),
+                                    VisibilityConfig(max_range=config.max_range))
+    smith = smith_reconstructability(samples.positions, samples.normals, views.positions, visibility)
+    images = sorted(str(p.relative_to(target.parents[1])) for p in (flight / "images").glob("*.png"))
+    target.parent.mkdir(parents=True, exist_ok=True)
+    partial = target.with_suffix(".partial.npz")
+    np.savez_compressed(
+        partial, points=samples.positions, normals=samples.normals,
+        view_positions=views.positions, view_quaternions=views.quaternions,
+        camera=np.array([views.camera.width, views.camera.height, views.camera.fx, views.camera.fy,
+                         views.camera.cx, views.camera.cy]),
+        incidence_indptr=visibility.indptr, incidence_views=visibility.view_index,
+        accuracy_target=accuracy_target(samples.positions, points, accuracy),
+        completeness_target=completeness_target(samples.positions, truth_positions, completeness,
+                                                threshold=config.completeness_threshold),
+        smith=smith, visible_count=visibility.counts(), image_paths=np.array(images))
+    partial.rename(target)  # a sample file exists only when complete
+
+
+def _manifest_entry(out: Path, target: Path, scene: SceneSpec, level: str, spec: TrajectorySpec,
+                    config: SimConfig) -> dict:
+    with np.load(target) as data:
+        count = int(len(data["points"]))
+        labelled = int(np.isfinite(data["accuracy_target"]).sum())
+        views = int(len(data["view_positions"]))
+    return {"file": str(target.relative_to(out)), "scene": scene.name, "family": scene.family,
+            "level": level, "trajectory": spec.name, "points": count, "labelled_points": labelled,
+            "views": views, "split": "test" if scene.family in config.test_families else "train",
+            "sha256": hashlib.sha256(target.read_bytes()).hexdigest()}
+
+
+# --- running ---------------------------------------------------------------------------------
+
+def _run(jobs: list[tuple[Callable, tuple]], workers: int, ray_address: str | None,
+         desc: str) -> Iterable:
+    """Results of fn(*args) for every job: in this process, local processes or Ray tasks."""
+    if ray_address:
+        import ray
+
+        if not ray.is_initialized():
+            ray.init(address=ray_address, log_to_driver=False)
+        remote = ray.remote(_call)
+        pending = [remote.remote(fn, args) for fn, args in jobs]
+        with tqdm(total=len(pending), desc=desc) as bar:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                bar.update(len(done))
+                yield ray.get(done[0])
+    elif workers > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = [pool.submit(_call, fn, args) for fn, args in jobs]
+            for future in tqdm(as_completed(futures), total=len(futures), desc=desc):
+                yield future.result()
+    else:
+        for fn, args in tqdm(jobs, desc=desc):
+            yield _call(fn, args)
+
+
+def _call(fn: Callable, args: tuple):
+    return fn(*args)
+
+
+def generate(config: SimConfig, out: Path, workers: int = 1, ray_address: str | None = None) -> dict:
+    """Make (or finish) the dataset in ``out``; returns the manifest."""
+    out = Path(out)
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(out / "logs" / "generate.log")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    started = time.perf_counter()
+    try:
+        (out / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=1))
+        list(_run([(build_scene, (out, s, config)) for s in config.scenes], workers, ray_address,
+                  "scenes"))
+        jobs = [(label_flight, (out, s, t, config)) for s in config.scenes for t in config.trajectories]
+        entries = [entry for batch in _run(jobs, workers, ray_address, "flights") for entry in batch]
+    finally:
+        log.removeHandler(handler)
+        handler.close()
+    manifest = {"format_version": FORMAT_VERSION, "config": dataclasses.asdict(config),
+                "versions": _versions(), "seconds": time.perf_counter() - started,
+                "samples": sorted(entries, key=lambda e: e["file"])}
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    return manifest
+
+
+def _versions() -> dict:
+    import pycolmap
+    import trimesh as trimesh_module
+
+    return {"numpy": np.__version__, "opencv": cv2.__version__, "pycolmap": pycolmap.__version__,
+            "trimesh": trimesh_module.__version__}

@@ -1,0 +1,81 @@
+"""Ground truth: how well a reconstruction matches the true scene, per proxy sample point.
+
+Accuracy of a reconstructed point is its distance to the true surface; completeness of a true
+surface sample is its distance to the nearest reconstructed point (DESIGN.md, paper 4.3).
+Two per-point targets on the proxy samples follow the paper's two training phases:
+
+* ``accuracy_target`` (phase 1): R_j = |Q_j| / sum over q in Q_j of acc_q, with Q_j the
+  reconstructed points within ``tau`` of proxy point j; NaN where Q_j is empty (the paper drops
+  those points).
+* ``completeness_target`` (phase 2): the fraction of true-surface samples within
+  ``radius`` of proxy point j whose completeness distance is under ``threshold``; 0 where no
+  true surface is near (an inaccurate proxy region gets a low value).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from recon_core.metrics import ReconstructionQuality, nearest_distances, quality_from_distances
+
+TAU_M = 0.2
+"""Phase-1 neighbourhood of a proxy point (paper: tau = 0.2 m)."""
+ACCURACY_FLOOR_M = 0.005
+"""Accuracies below this count as this, so R stays finite on exact points."""
+
+
+@dataclass
+class GroundTruth:
+    """Per-point errors of one reconstruction against the true scene."""
+
+    accuracy_m: np.ndarray
+    """Per reconstructed point: distance to the true surface."""
+    completeness_m: np.ndarray
+    """Per true-surface sample: distance to the nearest reconstructed point."""
+    truth_samples: np.ndarray
+    """The true-surface samples (M, 3) the completeness refers to."""
+    quality: ReconstructionQuality
+
+
+def evaluate(reconstructed: np.ndarray, true_mesh: trimesh.Trimesh, truth_samples: np.ndarray,
+             threshold: float = 0.05) -> GroundTruth:
+    """Accuracy against the true *surface* (exact point-to-triangle distance), completeness
+    against dense samples of it."""
+    reconstructed = np.asarray(reconstructed, dtype=float).reshape(-1, 3)
+    if len(reconstructed):
+        accuracy = np.abs(trimesh.proximity.ProximityQuery(true_mesh).on_surface(reconstructed)[1])
+    else:
+        accuracy = np.zeros(0)
+    completeness = nearest_distances(truth_samples, reconstructed)
+    return GroundTruth(accuracy, completeness, np.asarray(truth_samples, float),
+                       quality_from_distances(accuracy, completeness, threshold))
+
+
+def accuracy_target(proxy_points: np.ndarray, reconstructed: np.ndarray, accuracy_m: np.ndarray,
+                    tau: float = TAU_M) -> np.ndarray:
+    """Phase-1 label per proxy point (higher = better reconstructed); NaN where no
+    reconstructed point lies within tau."""
+    proxy_points = np.asarray(proxy_points, float).reshape(-1, 3)
+    out = np.full(len(proxy_points), np.nan)
+    if len(reconstructed) == 0:
+        return out
+    neighbours = cKDTree(reconstructed).query_ball_point(proxy_points, r=tau)
+    errors = np.maximum(np.asarray(accuracy_m, float), ACCURACY_FLOOR_M)
+    for j, near in enumerate(neighbours):
+        if near:
+            out[j] = len(near) / errors[near].sum()
+    return out
+
+
+def completeness_target(proxy_points: np.ndarray, truth_samples: np.ndarray,
+                        completeness_m: np.ndarray, radius: float = 1.0,
+                        threshold: float = 0.05) -> np.ndarray:
+    """Phase-2 label per proxy point in [0, 1]."""
+    proxy_points = np.asarray(proxy_points, float).reshape(-1, 3)
+    covered = np.asarray(completeness_m, float) <= threshold
+    neighbours = cKDTree(truth_samples).query_ball_point(proxy_points, r=radius)
+    return np.array([covered[near].mean() if near else 0.0 for near in neighbours])

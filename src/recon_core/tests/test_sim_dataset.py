@@ -1,0 +1,179 @@
+"""The simulation lab end to end on the tiny preset: render, real photogrammetry, labels.
+
+One residential scene, a nadir-only and an oblique flight, Fine and Box proxies; about a minute
+on two cores. The labels must react to the plan the right way and the run must resume.
+"""
+
+import dataclasses
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from recon_core.data import DEN_HAAG
+from recon_core.sim import dataset
+from recon_core.sim.scenes import GROUND, VEGETATION
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim_tiny")
+    started = time.monotonic()
+    manifest = dataset.generate(dataset.PRESETS["tiny"](), out)
+    return out, manifest, time.monotonic() - started
+
+
+def facade_recall(out, scene: str, trajectory: str, threshold: float) -> float:
+    """Share of true facade samples with a reconstructed point within ``threshold``."""
+    materials = np.load(out / "scenes" / scene / "materials.npy")
+    samples = np.load(out / "scenes" / scene / "truth_samples.npz")
+    material = materials[samples["faces"]]
+    facade = (np.abs(samples["normals"][:, 2]) < 0.3) & (material != GROUND) & (material != VEGETATION)
+    completeness = np.load(out / "flights" / scene / trajectory / "truth.npz")["completeness"]
+    return float(np.mean(completeness[facade] <= threshold))
+
+
+def test_manifest_lists_every_sample_file_with_its_checksum(tiny):
+    out, manifest, _ = tiny
+    config = dataset.PRESETS["tiny"]()
+    expected = {f"samples/{s.name}__{level}__{t.name}.npz" for s in config.scenes
+                for level in config.proxy_levels for t in config.trajectories}
+    assert {entry["file"] for entry in manifest["samples"]} == expected
+    for entry in manifest["samples"]:
+        assert hashlib.sha256((out / entry["file"]).read_bytes()).hexdigest() == entry["sha256"]
+        assert entry["split"] == "train" and entry["labelled_points"] > 0.3 * entry["points"]
+    assert json.loads((out / "manifest.json").read_text())["samples"] == manifest["samples"]
+    flights = len(config.trajectories) + ("inter" in config.proxy_levels)  # + the Inter pre-flight
+    assert (out / "logs" / "generate.log").read_text().count("reconstructed") == flights
+
+
+def test_sample_files_are_consistent(tiny):
+    out, manifest, _ = tiny
+    for entry in manifest["samples"]:
+        with np.load(out / entry["file"]) as data:
+            n, v = len(data["points"]), len(data["view_positions"])
+            assert data["normals"].shape == (n, 3) and data["view_quaternions"].shape == (v, 4)
+            indptr, views = data["incidence_indptr"], data["incidence_views"]
+            assert len(indptr) == n + 1 and indptr[-1] == len(views) and views.max() < v
+            assert np.array_equal(np.diff(indptr), data["visible_count"])
+            assert data["smith"].shape == (n,) and (data["smith"] >= 0).all()
+            assert ((data["completeness_target"] >= 0) & (data["completeness_target"] <= 1)).all()
+            finite = np.isfinite(data["accuracy_target"])
+            assert (data["accuracy_target"][finite] > 0).all()
+            assert len(data["image_paths"]) == v
+            assert all((out / path).is_file() for path in data["image_paths"])
+
+
+def test_nadir_only_plan_reconstructs_far_less_facade_than_oblique(tiny):
+    out, _, _ = tiny
+    threshold = dataset.PRESETS["tiny"]().completeness_threshold
+    nadir = facade_recall(out, "residential_0", "nadir", threshold)
+    oblique = facade_recall(out, "residential_0", "oblique", threshold)
+    assert oblique > 0.05
+    assert nadir < 0.3 * oblique, (nadir, oblique)
+    # and the labels on the proxy carry it: facade points of the Fine proxy get more completeness
+    labels = {}
+    for trajectory in ("nadir", "oblique"):
+        with np.load(out / f"samples/residential_0__fine__{trajectory}.npz") as data:
+            walls = np.abs(data["normals"][:, 2]) < 0.3
+            labels[trajectory] = data["completeness_target"][walls].mean()
+    assert labels["nadir"] < 0.5 * labels["oblique"], labels
+
+
+def test_labels_rank_with_the_smith_baseline_on_the_oblique_flight(tiny):
+    """Not a bar for the learned model: a sanity check that labels and geometry agree."""
+    from recon_core.metrics import spearman
+
+    out, _, _ = tiny
+    with np.load(out / "samples/residential_0__fine__oblique.npz") as data:
+        rho = spearman(data["visible_count"].astype(float), data["completeness_target"])
+    assert rho > 0.1
+
+
+def test_a_second_run_resumes_and_a_lost_file_comes_back_identical(tiny):
+    out, manifest, first_seconds = tiny
+    lost = out / manifest["samples"][0]["file"]
+    lost.unlink()
+    started = time.monotonic()
+    again = dataset.generate(dataset.PRESETS["tiny"](), out)
+    assert time.monotonic() - started < 0.5 * first_seconds
+    assert again["samples"] == manifest["samples"]  # same checksums: deterministic
+
+
+def test_report_writes_plots(tiny):
+    out, manifest, _ = tiny
+    done = subprocess.run([sys.executable, "-m", "recon_core.cli", "sim", "report", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    pngs = {p.name for p in (out / "report").glob("*.png")}
+    assert {f"{(out / e['file']).stem}.png" for e in manifest["samples"]} <= pngs
+    assert {"flight_residential_0_nadir.png", "flight_residential_0_oblique.png"} <= pngs
+    summary = json.loads((out / "report" / "summary.json").read_text())
+    assert len(summary["samples"]) == len(manifest["samples"])
+
+
+def test_errors_shrink_without_pose_noise(tmp_path, tiny):
+    """The tiny nadir flight's images reconstructed from exact poses and from three GNSS-noise
+    draws of the recorded poses (one draw can be lucky; the mean is not)."""
+    import trimesh
+
+    from recon_core.sim.reconstruct import reconstruct
+    from recon_core.sim.render import POSE_NOISE_PRESETS, perturb_poses
+    from recon_core.views_io import load_views
+
+    out, _, _ = tiny
+    flight = out / "flights/residential_0/nadir"
+    images = sorted((flight / "images").glob("*.png"))
+    views = load_views(flight / "views.json")
+    scene = trimesh.load(out / "scenes/residential_0/scene.ply", force="mesh")
+    tiny_config = dataset.PRESETS["tiny"]()
+    config = tiny_config.reconstruction
+    extent = dataset.load_sim_scene(tiny_config.scenes[0]).extent
+    surface = trimesh.proximity.ProximityQuery(scene)
+
+    def median_errors(recorded, name):
+        result = reconstruct(images, recorded, tmp_path / name, config)
+        sparse = result.sparse_points[dataset.inside_extent(result.sparse_points, extent)]
+        dense = result.dense_points[dataset.inside_extent(result.dense_points, extent)][::20]
+        return (np.median(np.abs(surface.on_surface(sparse)[1])),
+                np.median(np.abs(surface.on_surface(dense)[1])))
+
+    exact = median_errors(views, "exact")
+    noisy = np.mean([median_errors(perturb_poses(views, POSE_NOISE_PRESETS["gnss"],
+                                                 np.random.default_rng(seed)), f"gnss{seed}")
+                     for seed in (1, 2, 3)], axis=0)
+    assert exact[0] < 0.6 * noisy[0], (exact, noisy)  # tie points
+    assert exact[1] < 0.75 * noisy[1], (exact, noisy)  # dense cloud, what the labels use
+
+
+def test_cityjson_scene_from_the_command_line(tmp_path):
+    config = tmp_path / "config.json"
+    tiny = dataset.PRESETS["tiny"]()
+    config.write_text(json.dumps({"preset": "tiny", "proxy_levels": ["box"],
+                                  "trajectories": [dataclasses.asdict(tiny.trajectories[0])]}))
+    done = subprocess.run([sys.executable, "-m", "recon_core.cli", "sim", "generate", "--config",
+                           str(config), "--scene-file", str(DEN_HAAG), "--crop-size", "60",
+                           "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    (entry,) = manifest["samples"]
+    assert entry["family"] == "cityjson" and entry["level"] == "box"
+    assert entry["labelled_points"] > 0
+
+
+@pytest.mark.parametrize("mode", ["workers", "ray"])
+def test_jobs_run_in_other_processes_with_the_same_code_path(mode):
+    workers, address = (2, None) if mode == "workers" else (1, "local")
+    pids = list(dataset._run([(os.getpid, ())] * 3, workers, address, mode))
+    assert len(pids) == 3 and os.getpid() not in pids
+    if mode == "ray":
+        import ray
+
+        ray.shutdown()
