@@ -161,6 +161,13 @@ def validate_mission(views: ViewSet, limits: MissionLimits, safety: SafetyChecke
     bad = int((~report.ok).sum())
     if bad > 10:
         problems.append(f"... and {bad - 10} more unsafe viewpoints")
+    if bad == 0:  # legs are only worth checking between safe viewpoints
+        legs = safety.unsafe_legs(views.positions, limits.constraints)
+        for index in legs[:10]:
+            problems.append(f"leg {index} -> {index + 1} passes within "
+                            f"{limits.constraints.min_distance_to_proxy} m of the proxy or through it")
+        if len(legs) > 10:
+            problems.append(f"... and {len(legs) - 10} more unsafe legs")
     return problems
 
 

@@ -260,3 +260,17 @@ def test_mission_differences_nan_params():
     assert mission_differences(a, [RawMissionItem(0, 2, 178, param4=float("nan"))]) == []
     (problem,) = mission_differences(a, [RawMissionItem(0, 2, 178, param4=0.0)])
     assert "param4" in problem
+
+
+def test_validate_rejects_a_leg_through_the_building_between_safe_viewpoints(checker):
+    # West and East of the 30 m building at 25 m: both viewpoints are 20 m clear of it, the
+    # straight leg between them goes through it; a leg passing 8.5 m south of it is fine.
+    positions = np.array([[-30.0, 0.0, 25.0], [30.0, 0.0, 25.0], [30.0, -18.5, 25.0],
+                          [-30.0, -18.5, 25.0]])
+    views = ViewSet(positions, np.stack([gimbal_to_optical(90.0, -30.0)] * 4), CAMERA)
+    limits = MissionLimits(FlightConstraints(min_altitude=20.0, max_altitude=120.0,
+                                             min_distance_to_proxy=8.0, geofence=[]))
+    assert checker.check(positions, limits.constraints).ok.all()
+    (problem,) = validate_mission(views, limits, checker)
+    assert problem.startswith("leg 0 -> 1 passes") and "8.0 m" in problem
+    assert checker.unsafe_legs(positions[1:], limits.constraints).size == 0

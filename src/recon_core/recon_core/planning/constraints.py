@@ -112,6 +112,22 @@ class SafetyChecker:
             enclosed[hit] |= normals[face[hit]] @ np.asarray(direction) > 0
         return enclosed
 
+    def unsafe_legs(self, positions: np.ndarray, constraints: FlightConstraints,
+                    step_m: float = 2.0) -> np.ndarray:
+        """Indices i of the legs positions[i] -> positions[i + 1] that pass inside the proxy or
+        closer to it than the minimum distance: safe viewpoints can still be joined by a line
+        through a building."""
+        positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+        if len(positions) < 2:
+            return np.zeros(0, dtype=np.int64)
+        starts, ends = positions[:-1], positions[1:]
+        samples = np.maximum(np.ceil(np.linalg.norm(ends - starts, axis=1) / step_m), 1).astype(int)
+        leg = np.repeat(np.arange(len(starts)), samples + 1)
+        fraction = np.concatenate([np.linspace(0.0, 1.0, n + 1) for n in samples])[:, None]
+        points = starts[leg] + fraction * (ends[leg] - starts[leg])
+        bad = (self.clearance(points) < constraints.min_distance_to_proxy) | self.inside(points)
+        return np.unique(leg[bad])
+
     def check(self, positions: np.ndarray, constraints: FlightConstraints) -> SafetyReport:
         positions = np.asarray(positions, dtype=float).reshape(-1, 3)
         z = positions[:, 2]
