@@ -16,6 +16,7 @@ from recon_core.frames import gimbal_to_optical, look_at
 from recon_core.planning.constraints import FlightConstraints, SafetyChecker
 from recon_core.planning.oblique import ObliqueGridConfig, plan_oblique_grid
 from recon_core.sim.scenes import SimScene
+from recon_core.views_io import load_views
 
 
 @dataclass
@@ -24,7 +25,7 @@ class TrajectorySpec:
 
     name: str
     kind: str
-    """A key of TRAJECTORIES: oblique, nadir, orbit, perturbed."""
+    """A key of TRAJECTORIES: oblique, nadir, orbit, perturbed, file."""
     altitude: float = 60.0
     """Flight altitude above the scene's ground (m)."""
     front_overlap: float = 0.7
@@ -43,6 +44,8 @@ class TrajectorySpec:
     perturb_angle_deg: float = 8.0
     """Std of the heading and pitch jitter of a perturbed plan (degrees)."""
     seed: int = 0
+    path: str | None = None
+    """Views file (e.g. a planner's plan.json) for kind "file"; its camera is used."""
 
 
 def _grid(scene: SimScene, camera: CameraModel, spec: TrajectorySpec, obliques: bool) -> ViewSet:
@@ -83,11 +86,18 @@ def _perturbed(scene: SimScene, camera: CameraModel, spec: TrajectorySpec) -> Vi
     return ViewSet(positions, gimbal_to_optical(heading, pitch), camera)
 
 
+def _from_file(scene: SimScene, camera: CameraModel, spec: TrajectorySpec) -> ViewSet:
+    if not spec.path:
+        raise ValueError(f"trajectory {spec.name}: kind 'file' needs a path to a views file")
+    return load_views(spec.path)
+
+
 TRAJECTORIES: dict[str, Callable[[SimScene, CameraModel, TrajectorySpec], ViewSet]] = {
     "oblique": lambda scene, camera, spec: _grid(scene, camera, spec, obliques=True),
     "nadir": lambda scene, camera, spec: _grid(scene, camera, spec, obliques=False),
     "orbit": _orbit,
     "perturbed": _perturbed,
+    "file": _from_file,
 }
 
 
