@@ -216,7 +216,11 @@ def _inter_proxy(out: Path, scene: SimScene, config: SimConfig) -> trimesh.Trime
     reconstruction = fly_and_reconstruct(flight, scene, config.preflight, config)
     points = reconstruction.dense_points if len(reconstruction.dense_points) else \
         reconstruction.sparse_points
-    return proxy_from_points(points[inside_extent(points, scene.extent)], ground_z=scene.ground_z)
+    try:
+        return proxy_from_points(points[inside_extent(points, scene.extent)], ground_z=scene.ground_z)
+    except ValueError as error:
+        raise ValueError(f"scene {scene.name}: the pre-flight reconstruction ({reconstruction.stats}) "
+                         f"cannot make an Inter proxy: {error}") from error
 
 
 # --- flights -----------------------------------------------------------------------------------
