@@ -72,6 +72,11 @@ class ReconstructionConfig:
     """Rounds of (triangulate with the current poses, bundle-adjust, align). The first uses the
     recorded poses; later ones retriangulate with refined poses, which recovers the tracks the
     noisy poses rejected; with GNSS-grade poses the model stops changing after 3."""
+    initial_pose_tolerance: float = 3.0
+    """Factor on the triangulation limits in the first round, at the recorded poses: GNSS/INS
+    attitude errors alone move points by several pixels, and strict limits there can leave no
+    image registered (seen on a Den Haag pre-flight). Bundle adjustment and the final filter
+    at ``max_reprojection_error_px`` follow."""
     max_reprojection_error_px: float = 4.0
     """Triangulated points with a larger reprojection error are filtered out."""
     min_triangulation_angle_deg: float = 1.5
@@ -444,13 +449,19 @@ def _set_pose(model: pycolmap.Reconstruction, image_id: int, rotation, position)
     model.frame(model.image(image_id).frame_id).rig_from_world = _cam_from_world(rotation, position)
 
 
-def _triangulation_options(config: ReconstructionConfig) -> pycolmap.IncrementalPipelineOptions:
+def _triangulation_options(config: ReconstructionConfig, tolerance: float = 1.0
+                           ) -> pycolmap.IncrementalPipelineOptions:
+    """COLMAP's triangulation settings; ``tolerance`` scales its reprojection and angle limits
+    (the first round triangulates at the recorded, noisy poses)."""
     options = pycolmap.IncrementalPipelineOptions()
     options.num_threads = config.num_threads
     options.random_seed = config.seed
-    options.mapper.filter_max_reproj_error = config.max_reprojection_error_px
+    options.mapper.filter_max_reproj_error = config.max_reprojection_error_px * tolerance
     options.mapper.filter_min_tri_angle = config.min_triangulation_angle_deg
     options.triangulation.min_angle = config.min_triangulation_angle_deg
+    for name in ("create_max_angle_error", "continue_max_angle_error", "merge_max_reproj_error",
+                 "complete_max_reproj_error"):
+        setattr(options.triangulation, name, getattr(options.triangulation, name) * tolerance)
     options.triangulation.random_seed = config.seed
     options.ba_refine_focal_length = False
     options.ba_refine_principal_point = False
@@ -600,12 +611,14 @@ def reconstruct(images: list[Path], recorded: ViewSet, workdir: Path,
             model, index_of_id = _model_with_poses(database, names, recorded)
         bar.update()
 
+        initial = _triangulation_options(config, config.initial_pose_tolerance)
         options = _triangulation_options(config)
         registered_ids: list[int] = []
-        for _ in range(max(1, config.refinement_rounds)):
+        for round_index in range(max(1, config.refinement_rounds)):
             with timer("triangulation"):
                 model = pycolmap.triangulate_points(model, database, folder, workdir / "sparse",
-                                                    clear_points=True, options=options)
+                                                    clear_points=True,
+                                                    options=initial if round_index == 0 else options)
                 registered_ids = _registered_ids(model, config)
                 for image_id in set(model.images) - set(registered_ids):  # back to the log's pose
                     i = index_of_id[image_id]
