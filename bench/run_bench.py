@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import platform
-import socket
 import time
 from pathlib import Path
 
@@ -20,7 +19,7 @@ from recon_core.camera import CameraModel, ViewSet
 from recon_core.data import DEN_HAAG
 from recon_core.frames import gimbal_to_optical
 from recon_core.heuristics import smith_reconstructability
-from recon_core.mavlink_client import MissionClient
+from recon_core.mavlink_client import MissionClient, free_udp_port
 from recon_core.meshes import load_scene
 from recon_core.mission import viewpoints_to_waypoints, waypoints_to_raw_items
 from recon_core.planning import PlanningContext, PlanRequest, plan_acquisition
@@ -173,9 +172,7 @@ def main() -> None:
     # 4. MAVLink mission upload of that plan to the simulated vehicle over UDP loopback.
     waypoints = viewpoints_to_waypoints(plan.views, scene.origin)
     items = waypoints_to_raw_items(waypoints)
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
+    port = free_udp_port()
     with SimulatedVehicle(port, home=scene.origin) as _, \
             MissionClient(f"udpin://127.0.0.1:{port}") as client:
         client.connect()

@@ -14,7 +14,6 @@ import json
 import os
 import random
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -24,12 +23,6 @@ import numpy as np
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def write_params(out: Path, scene: Path, crop_size: float, port: int, domain_id: int,
@@ -56,6 +49,7 @@ def run(args: argparse.Namespace) -> dict:
 
     from recon_core.frames import geodetic_to_enu
     from recon_core.graph_launcher import NodeGraph, read_graph_config
+    from recon_core.mavlink_client import free_udp_port
     from recon_core.meshes import load_scene
     from recon_core.msgconv import viewpoints_from_msg
     from recon_interfaces.action import ExecuteMission, PlanAcquisition

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import os
-import socket
 import time
 from pathlib import Path
 
@@ -23,7 +22,7 @@ from ros_helpers import DEN_HAAG, REPO
 from recon_core.camera import ViewSet
 from recon_core.frames import geodetic_to_enu, optical_to_gimbal
 from recon_core.graph_launcher import NodeGraph, read_graph_config
-from recon_core.mavlink_client import MissionClient, from_mavsdk_item
+from recon_core.mavlink_client import MissionClient, free_udp_port, from_mavsdk_item
 from recon_core.meshes import load_scene
 from recon_core.mission import mission_differences
 from recon_core.msgconv import fill_viewpoints, viewpoints_from_msg
@@ -37,12 +36,6 @@ SPEEDUP = 40.0
 CONNECT_TIMEOUT_S = 2.0
 PHOTO_TOLERANCE_M = 0.1
 """The vehicle settles onto each waypoint during its 1 s hold, before the photo fires."""
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 class Fleet:

@@ -12,7 +12,8 @@ import trimesh
 
 from recon_core.camera import ViewSet
 from recon_core.frames import enu_to_geodetic, optical_to_gimbal, pose_to_colmap
-from recon_core.mission import RawMissionItem
+from recon_core.mission import RawMissionItem, viewpoints_to_waypoints, waypoints_to_raw_items
+from recon_core.views_io import save_views
 
 QGC_FIRMWARE = {"px4": 12, "ardupilot": 3, "generic": 0}
 GLOBAL_FRAMES = {0, 3, 5, 6, 10, 11}
@@ -144,9 +145,6 @@ def export_plan(directory: Path, views: ViewSet, path_enu: np.ndarray,
                 values: np.ndarray | None = None, points: np.ndarray | None = None,
                 **plan_extra) -> dict[str, Path]:
     """Write every export of a plan into ``directory``; returns what was written."""
-    from recon_core.mission import viewpoints_to_waypoints, waypoints_to_raw_items
-    from recon_core.views_io import save_views
-
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     home = np.asarray(path_enu[0], dtype=float)

@@ -243,6 +243,13 @@ class MissionClient:
         return "vehicle still connected" if self.is_connected() else "vehicle no longer connected"
 
 
+def free_udp_port() -> int:
+    """A UDP port on the loopback interface that nothing is bound to right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
 def _import_plan(mission_raw: MissionRaw, path: str | Path) -> list[RawMissionItem]:
     try:
         imported = mission_raw.import_qgroundcontrol_mission(str(path)).mission_items
@@ -258,9 +265,7 @@ def _import_plan_offline(path: str | Path) -> list[RawMissionItem]:
     (raw:// connections would avoid the port, but handing bytes across inside MAVSDK's send
     callbacks deadlocks once both sides answer each other.)
     """
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
+    port = free_udp_port()
     stand_in = Mavsdk(Configuration.create_with_component_type(ComponentType.AUTOPILOT))
     importer = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
     try:

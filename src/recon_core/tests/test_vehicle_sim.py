@@ -5,7 +5,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -14,7 +13,7 @@ import pymap3d
 import pytest
 
 from recon_core.exports import write_qgc_plan
-from recon_core.mavlink_client import LinkError, MissionClient, UploadError
+from recon_core.mavlink_client import LinkError, MissionClient, UploadError, free_udp_port
 from recon_core.mission import (
     MissionWaypoint,
     mission_differences,
@@ -30,12 +29,6 @@ MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW = 1000
 MAV_CMD_IMAGE_START_CAPTURE = 2000
 
 pytestmark = pytest.mark.timeout(60)
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 def waypoints_near_home(count: int = 4) -> list[MissionWaypoint]:
