@@ -20,6 +20,7 @@ from recon_core.sim.reconstruct import (
     ReconstructionConfig,
     detect_sky,
     fuse_points,
+    inside_extent,
     left_right_check,
     reconstruct,
     refine_disparity,
@@ -86,8 +87,9 @@ def lab(tmp_path_factory):
         sky.append(rendered.face == SKY)
     cache = {}
 
-    def run(noise: str, dense: bool = True, subset=None, seed: int = 1, masks: bool = False, **settings):
-        key = (noise, dense, None if subset is None else tuple(subset), seed, masks,
+    def run(noise: str, dense: bool = True, subset=None, seed: int = 1, masks: bool = False,
+            dense_extent=None, **settings):
+        key = (noise, dense, None if subset is None else tuple(subset), seed, masks, dense_extent,
                tuple(sorted(settings.items())))
         if key not in cache:
             recorded = perturb_poses(true, POSE_NOISE_PRESETS[noise], np.random.default_rng(seed))
@@ -95,7 +97,7 @@ def lab(tmp_path_factory):
             result = reconstruct([paths[i] for i in index], recorded.subset(index),
                                  folder / f"work_{len(cache)}", ReconstructionConfig(dense=dense, **settings),
                                  sky_masks=[sky[i] for i in index] if masks else None,
-                                 progress=noise == "rtk")
+                                 progress=noise == "rtk", dense_extent=dense_extent)
             cache[key] = result, recorded.subset(index)
         return cache[key]
 
@@ -300,6 +302,18 @@ def test_rtk_flight_gives_accurate_sparse_and_dense_clouds(lab):
     assert np.percentile(dense_error, 99) < 0.6  # without the left-right check and the vote: ~3 m
     centre_error = np.linalg.norm(result.views.positions - true.positions, axis=1)[result.registered]
     assert np.median(centre_error) < 0.05
+
+
+def test_dense_extent_crops_the_cloud_before_fusion(lab):
+    full, _ = lab["run"]("rtk")
+    extent = tuple(0.5 * np.asarray(lab["scene"].extent))  # the central quarter
+    cropped, _ = lab["run"]("rtk", dense_extent=extent)
+    inside = full.dense_points[inside_extent(full.dense_points, extent)]
+    assert len(inside) < 0.8 * len(full.dense_points)
+    assert inside_extent(cropped.dense_points, extent).all()
+    # Fusion is local, so only the voxels on the border can differ (and COLMAP's threads
+    # make two runs differ by ~0.01 %)
+    assert abs(len(cropped.dense_points) - len(inside)) < 0.01 * len(inside)
 
 
 @pytest.mark.slow

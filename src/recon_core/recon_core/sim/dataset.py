@@ -39,7 +39,7 @@ from recon_core.heuristics import smith_reconstructability
 from recon_core.sampling import sample_surface
 from recon_core.sim.labels import accuracy_target, completeness_target, evaluate
 from recon_core.sim.proxies import make_proxy, proxy_from_points
-from recon_core.sim.reconstruct import Reconstruction, ReconstructionConfig, reconstruct
+from recon_core.sim.reconstruct import Reconstruction, ReconstructionConfig, inside_extent, reconstruct
 from recon_core.sim.render import (
     IMAGE_DEGRADATION_PRESETS,
     POSE_NOISE_PRESETS,
@@ -248,7 +248,8 @@ def fly_and_reconstruct(directory: Path, scene: SimScene, spec: TrajectorySpec, 
     if (recon_dir / "reconstruction.npz").exists():
         return load_reconstruction(recon_dir, recorded.camera)
     started = time.perf_counter()
-    reconstruction = reconstruct(images, recorded, recon_dir, config.reconstruction)
+    reconstruction = reconstruct(images, recorded, recon_dir, config.reconstruction,
+                                 dense_extent=scene.extent)
     save_reconstruction(recon_dir, reconstruction)
     record_stage_time(directory, "reconstruct", time.perf_counter() - started, **{
         f"reconstruct_{stage}": seconds for stage, seconds in reconstruction.timings.items()})
@@ -345,13 +346,6 @@ def label_flight(out: Path, scene_spec: SceneSpec, spec: TrajectorySpec, config:
             record_stage_time(flight, "label", time.perf_counter() - started)
         entries.append(_manifest_entry(out, target, scene_spec, level, spec, config))
     return entries
-
-
-def inside_extent(points: np.ndarray, extent) -> np.ndarray:
-    """Mask of points whose x, y lie in the scene's (xmin, ymin, xmax, ymax)."""
-    xmin, ymin, xmax, ymax = extent
-    return ((points[:, 0] >= xmin) & (points[:, 0] <= xmax)
-            & (points[:, 1] >= ymin) & (points[:, 1] <= ymax))
 
 
 def _write_samples(target: Path, proxy: trimesh.Trimesh, views: ViewSet, points: np.ndarray,

@@ -566,12 +566,16 @@ def _align(model: pycolmap.Reconstruction, image_ids: list[int], index_of_id: di
 
 def reconstruct(images: list[Path], recorded: ViewSet, workdir: Path,
                 config: ReconstructionConfig | None = None,
-                sky_masks: list[np.ndarray] | None = None, progress: bool = False) -> Reconstruction:
+                sky_masks: list[np.ndarray] | None = None, progress: bool = False,
+                dense_extent: tuple[float, float, float, float] | None = None) -> Reconstruction:
     """Sparse (and dense) reconstruction of ``images`` taken at the ``recorded`` poses.
 
     ``recorded`` carries the log's poses (noisy like GNSS/INS) and the calibrated camera; the
     images are what the camera saw at the true poses. ``sky_masks`` (H x W bool, True = sky)
     keep dense stereo off the sky; without them bright textureless pixels are detected.
+    ``dense_extent`` (map xmin, ymin, xmax, ymax) drops each pair's dense points outside it
+    before fusion: oblique views see the ground far beyond the area of interest (a 350-image
+    flight of a 100 m block fused 33 M points, most of them outside it).
     Working files (``database.db``, ``colmap_images/`` links, ``pairs.txt``) go to ``workdir``
     and are overwritten.
     """
@@ -648,7 +652,7 @@ def reconstruct(images: list[Path], recorded: ViewSet, workdir: Path,
         bar.set_postfix_str("dense")
         with timer("dense"):
             dense, dense_stats = _dense(images, model, index_of_id, refined, registered_ids, config,
-                                        sky_masks, progress)
+                                        sky_masks, progress, dense_extent)
         stats.update(dense_stats)
     stats["dense_points"] = len(dense)
     bar.update()
@@ -735,8 +739,15 @@ def _opencv_intrinsics(camera: CameraModel) -> np.ndarray:
     return np.array([[camera.fx, 0.0, camera.cx - 0.5], [0.0, camera.fy, camera.cy - 0.5], [0.0, 0.0, 1.0]])
 
 
+def inside_extent(points: np.ndarray, extent) -> np.ndarray:
+    """Mask of points whose x, y lie in the map-frame (xmin, ymin, xmax, ymax)."""
+    xmin, ymin, xmax, ymax = extent
+    return ((points[:, 0] >= xmin) & (points[:, 0] <= xmax)
+            & (points[:, 1] >= ymin) & (points[:, 1] <= ymax))
+
+
 def _dense(images: list[Path], model, index_of_id, views: ViewSet, registered_ids, config,
-           sky_masks, progress: bool) -> tuple[np.ndarray, dict]:
+           sky_masks, progress: bool, extent) -> tuple[np.ndarray, dict]:
     pairs = _dense_pairs(model, index_of_id, views, registered_ids, config)
     cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -753,6 +764,8 @@ def _dense(images: list[Path], model, index_of_id, views: ViewSet, registered_id
     clouds, pair_ids = [], []
     for k, (i, j, shared) in enumerate(tqdm(pairs, desc="dense pairs", disable=not progress)):
         points = stereo_pair(views, i, j, shared, load(i), load(j), config)
+        if extent is not None:
+            points = points[inside_extent(points, extent)]
         if len(points):
             clouds.append(points)
             pair_ids.append(np.full(len(points), k, dtype=np.int32))
