@@ -94,8 +94,11 @@ class SimConfig:
     """A true sample is reconstructed when a point lies within this distance (m)."""
     max_range: float = 120.0
     """Visibility range for the incidence and the baselines (m)."""
-    max_evaluated_points: int = 400_000
-    """Reconstructed points evaluated per flight (a seeded random subset beyond this)."""
+    max_evaluated_points: int = 20_000_000
+    """Reconstructed points evaluated per flight, a memory guard (a seeded random subset beyond
+    this). Every point counts: a 10 % subset (the old 400 k cap on a 3.8 M point flight) left
+    2 of 3 proxy points without a phase-1 label and made the true surface look 5x less
+    complete than it was."""
     test_families: tuple[str, ...] = ("industrial",)
     """Families held out for testing: their samples are marked split = "test"."""
     preflight: TrajectorySpec = field(default_factory=lambda: TrajectorySpec(
@@ -322,18 +325,25 @@ def label_flight(out: Path, scene_spec: SceneSpec, spec: TrajectorySpec, config:
     points = reconstruction.dense_points if len(reconstruction.dense_points) else \
         reconstruction.sparse_points
     points = points[inside_extent(points, scene.extent)]  # the ground beyond is not the scene
-    if len(points) > config.max_evaluated_points:  # exact point-to-surface distance: ~40k points/s
+    if len(points) > config.max_evaluated_points:
         keep = np.random.default_rng(config.seed).choice(len(points), config.max_evaluated_points,
                                                          replace=False)
         points = points[np.sort(keep)]
     if truth_path.exists():
-        stored = np.load(truth_path)
-        points, accuracy, completeness = stored["points"], stored["accuracy"], stored["completeness"]
+        with np.load(truth_path) as stored:
+            points, accuracy, completeness = (stored["points"].astype(float), stored["accuracy"],
+                                              stored["completeness"])
     else:
         started = time.perf_counter()
         truth = evaluate(points, scene.mesh, truth_file["positions"], config.completeness_threshold)
-        accuracy, completeness = truth.accuracy_m, truth.completeness_m
-        np.savez_compressed(truth_path, points=points, accuracy=accuracy, completeness=completeness)
+        # float32 (sub-mm here, half the disk); labelled as stored, so a resume is identical
+        points = points.astype(np.float32).astype(float)
+        accuracy = truth.accuracy_m.astype(np.float32)
+        completeness = truth.completeness_m.astype(np.float32)
+        partial = truth_path.with_suffix(".partial.npz")
+        np.savez_compressed(partial, points=points.astype(np.float32), accuracy=accuracy,
+                            completeness=completeness)
+        partial.rename(truth_path)
         record_stage_time(flight, "evaluate", time.perf_counter() - started, evaluated_points=len(points))
     entries = []
     for level in config.proxy_levels:

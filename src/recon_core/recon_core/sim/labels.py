@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import igl
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
@@ -43,11 +44,15 @@ class GroundTruth:
 
 def evaluate(reconstructed: np.ndarray, true_mesh: trimesh.Trimesh, truth_samples: np.ndarray,
              threshold: float = 0.05) -> GroundTruth:
-    """Accuracy against the true *surface* (exact point-to-triangle distance), completeness
-    against dense samples of it."""
-    reconstructed = np.asarray(reconstructed, dtype=float).reshape(-1, 3)
+    """Accuracy against the true *surface* (exact point-to-triangle distance, libigl's AABB
+    tree: ~200 k points/s on this machine, 5x trimesh's), completeness against dense samples
+    of it."""
+    reconstructed = np.ascontiguousarray(np.asarray(reconstructed, dtype=np.float64).reshape(-1, 3))
     if len(reconstructed):
-        accuracy = np.abs(trimesh.proximity.ProximityQuery(true_mesh).on_surface(reconstructed)[1])
+        squared = igl.point_mesh_squared_distance(
+            reconstructed, np.ascontiguousarray(true_mesh.vertices, dtype=np.float64),
+            np.ascontiguousarray(true_mesh.faces, dtype=np.int64))[0]
+        accuracy = np.sqrt(squared)
     else:
         accuracy = np.zeros(0)
     completeness = nearest_distances(truth_samples, reconstructed)

@@ -1,0 +1,39 @@
+"""Ground-truth labels on geometry whose answers are known by construction."""
+
+import numpy as np
+import trimesh
+
+from recon_core.sim.labels import ACCURACY_FLOOR_M, accuracy_target, completeness_target, evaluate
+
+
+def test_accuracy_is_the_exact_distance_to_the_true_surface():
+    box = trimesh.creation.box(extents=(10.0, 10.0, 10.0))  # faces at +-5
+    rng = np.random.default_rng(0)
+    grid = np.arange(-4.0, 4.5, 1.0)  # samples 1 m apart, further than any offset
+    on_top = np.array([[x, y, 5.0] for x in grid for y in grid])
+    n = len(on_top)
+    offsets = rng.uniform(-0.3, 0.3, n)
+    near_top = on_top + np.outer(offsets, [0.0, 0.0, 1.0])
+    corner = np.array([[6.0, 6.0, 6.0]])  # nearest surface point is the corner (5, 5, 5)
+    truth = evaluate(np.vstack([near_top, corner]), box, on_top, threshold=0.1)
+    assert np.allclose(truth.accuracy_m[:n], np.abs(offsets), atol=1e-9)
+    assert np.isclose(truth.accuracy_m[n], np.sqrt(3.0))
+    # completeness: each true sample's distance to the nearest reconstructed point
+    assert np.allclose(truth.completeness_m, np.abs(offsets), atol=1e-9)
+    assert np.isclose(truth.quality.recall, np.mean(np.abs(offsets) <= 0.1))
+
+
+def test_labels_rank_accurate_and_complete_regions_higher():
+    proxy_points = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [20.0, 0.0, 0.0]])
+    reconstructed = np.array([[0.05, 0.0, 0.0], [-0.05, 0.0, 0.0], [10.1, 0.0, 0.0]])
+    accuracy = np.array([0.01, 0.03, 0.2])
+    target = accuracy_target(proxy_points, reconstructed, accuracy)
+    assert np.isclose(target[0], 2 / 0.04) and np.isclose(target[1], 1 / 0.2)
+    assert np.isnan(target[2]), "no reconstructed point within tau"
+    assert np.isclose(accuracy_target(proxy_points[:1], proxy_points[:1], np.zeros(1))[0],
+                      1 / ACCURACY_FLOOR_M)
+
+    truth_samples = np.array([[0.0, 0.5, 0.0], [0.0, -0.5, 0.0], [10.0, 0.5, 0.0], [10.0, -0.5, 0.0]])
+    completeness = np.array([0.01, 0.02, 0.01, 0.5])
+    covered = completeness_target(proxy_points, truth_samples, completeness, radius=1.0, threshold=0.05)
+    assert np.allclose(covered, [1.0, 0.5, 0.0])
