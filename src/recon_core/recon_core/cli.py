@@ -154,6 +154,23 @@ def cmd_sim_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sim_check(args: argparse.Namespace) -> int:
+    from recon_core.sim.check import check, format_table
+
+    result = check(args.directory)
+    if result.groups:
+        print(format_table(result))
+    if args.directory.is_dir():
+        (args.directory / "check.json").write_text(json.dumps(
+            {"ok": result.ok, "problems": result.problems, "groups": result.groups,
+             "files": result.files}, indent=1))
+    for problem in result.problems:
+        print(f"problem: {problem}", file=sys.stderr)
+    verdict = "ok" if result.ok else f"{len(result.problems)} problems"
+    print(f"{len(result.files)} sample files checked: {verdict}")
+    return 0 if result.ok else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="recon", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -231,6 +248,10 @@ def build_parser() -> argparse.ArgumentParser:
     report_parser = sim_commands.add_parser("report", help="plots of a generated dataset")
     report_parser.add_argument("directory", type=Path)
     report_parser.set_defaults(run=cmd_sim_report)
+    check_parser = sim_commands.add_parser(
+        "check", help="verify a generated dataset (checksums, label ranges, labels react to coverage)")
+    check_parser.add_argument("directory", type=Path)
+    check_parser.set_defaults(run=cmd_sim_check)
 
     simulator = commands.add_parser(
         "vehicle-sim", add_help=False,

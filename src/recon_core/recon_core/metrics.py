@@ -40,13 +40,17 @@ class ReconstructionQuality:
     threshold: float
 
 
-def nearest_distances(queries: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """Distance from each query point to its nearest reference point (inf if none)."""
+def nearest_distances(queries: np.ndarray, reference: np.ndarray,
+                      max_distance: float = np.inf) -> np.ndarray:
+    """Distance from each query point to its nearest reference point; inf if there is none
+    within ``max_distance``. Bound it for queries far from a big cloud: unbounded, cKDTree
+    took ~100 min for the 460 k true samples of a scene an orbit flight reconstructed 13 % of
+    (1.2 M points); bounded at 1 m, 9 s."""
     queries = np.asarray(queries, float).reshape(-1, 3)
     reference = np.asarray(reference, float).reshape(-1, 3)
     if len(reference) == 0:
         return np.full(len(queries), np.inf)
-    return cKDTree(reference).query(queries, k=1)[0]
+    return cKDTree(reference).query(queries, k=1, distance_upper_bound=max_distance)[0]
 
 
 def reconstruction_quality(reconstructed: np.ndarray, truth_samples: np.ndarray,

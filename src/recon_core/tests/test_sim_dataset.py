@@ -177,3 +177,34 @@ def test_jobs_run_in_other_processes_with_the_same_code_path(mode):
         import ray
 
         ray.shutdown()
+
+
+def test_check_passes_a_sound_dataset_and_catches_a_corrupt_one(tiny, tmp_path):
+    out, manifest, _ = tiny
+    command = [sys.executable, "-m", "recon_core.cli", "sim", "check"]
+    done = subprocess.run(command + [str(out)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "train/fine/oblique" in done.stdout
+    report = json.loads((out / "check.json").read_text())
+    assert report["ok"] and len(report["files"]) == len(manifest["samples"])
+
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    (copy / "manifest.json").write_text((out / "manifest.json").read_text())
+    (copy / "samples").mkdir()
+    first, second = manifest["samples"][0]["file"], manifest["samples"][1]["file"]
+    corrupt = bytearray((out / first).read_bytes())
+    corrupt[len(corrupt) // 2] ^= 0xFF
+    (copy / first).write_bytes(bytes(corrupt))
+    with np.load(out / second) as data:  # re-saved with a label out of range
+        arrays = {key: data[key] for key in data.files}
+    arrays["completeness_target"][0] = 1.5
+    np.savez(copy / second, **arrays)
+    entries = {e["file"]: e for e in manifest["samples"]}
+    entries[second]["sha256"] = hashlib.sha256((copy / second).read_bytes()).hexdigest()
+    (copy / "manifest.json").write_text(json.dumps({**manifest, "samples": list(entries.values())}))
+    done = subprocess.run(command + [str(copy)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 1
+    assert f"{first}: checksum differs" in done.stderr
+    assert f"{second}: completeness_target outside [0, 1]" in done.stderr
+    assert f"{manifest['samples'][2]['file']}: missing" in done.stderr

@@ -21,6 +21,8 @@ def test_accuracy_is_the_exact_distance_to_the_true_surface():
     # completeness: each true sample's distance to the nearest reconstructed point
     assert np.allclose(truth.completeness_m, np.abs(offsets), atol=1e-9)
     assert np.isclose(truth.quality.recall, np.mean(np.abs(offsets) <= 0.1))
+    far = evaluate(near_top, box, np.array([[0.0, 0.0, -5.0]]), max_completeness_m=1.0)
+    assert np.isinf(far.completeness_m).all(), "no reconstructed point within the search radius"
 
 
 def test_labels_rank_accurate_and_complete_regions_higher():

@@ -25,6 +25,10 @@ from recon_core.metrics import ReconstructionQuality, nearest_distances, quality
 
 TAU_M = 0.2
 """Phase-1 neighbourhood of a proxy point (paper: tau = 0.2 m)."""
+COMPLETENESS_MAX_M = 1.0
+"""Completeness distances are searched this far; a true sample with no reconstructed point
+within it gets inf (10x the largest completeness threshold in use; the search is bounded for
+speed, see metrics.nearest_distances)."""
 ACCURACY_FLOOR_M = 0.005
 """Accuracies below this count as this, so R stays finite on exact points."""
 
@@ -36,14 +40,15 @@ class GroundTruth:
     accuracy_m: np.ndarray
     """Per reconstructed point: distance to the true surface."""
     completeness_m: np.ndarray
-    """Per true-surface sample: distance to the nearest reconstructed point."""
+    """Per true-surface sample: distance to the nearest reconstructed point (inf beyond
+    COMPLETENESS_MAX_M)."""
     truth_samples: np.ndarray
     """The true-surface samples (M, 3) the completeness refers to."""
     quality: ReconstructionQuality
 
 
 def evaluate(reconstructed: np.ndarray, true_mesh: trimesh.Trimesh, truth_samples: np.ndarray,
-             threshold: float = 0.05) -> GroundTruth:
+             threshold: float = 0.05, max_completeness_m: float = COMPLETENESS_MAX_M) -> GroundTruth:
     """Accuracy against the true *surface* (exact point-to-triangle distance, libigl's AABB
     tree: ~200 k points/s on this machine, 5x trimesh's), completeness against dense samples
     of it."""
@@ -55,7 +60,7 @@ def evaluate(reconstructed: np.ndarray, true_mesh: trimesh.Trimesh, truth_sample
         accuracy = np.sqrt(squared)
     else:
         accuracy = np.zeros(0)
-    completeness = nearest_distances(truth_samples, reconstructed)
+    completeness = nearest_distances(truth_samples, reconstructed, max_completeness_m)
     return GroundTruth(accuracy, completeness, np.asarray(truth_samples, float),
                        quality_from_distances(accuracy, completeness, threshold))
 

@@ -96,8 +96,14 @@ def plot_flight(path: Path, flight: Path, scene_dir: Path) -> dict:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
-    return {"accuracy_p50_m": float(np.median(truth["accuracy"])) if len(truth["accuracy"]) else None,
-            "completeness_p50_m": float(np.median(truth["completeness"]))}
+    accuracy = truth["accuracy"]
+    return {"accuracy_p50_m": _finite_or_none(np.median(accuracy)) if len(accuracy) else None,
+            "completeness_p50_m": _finite_or_none(np.median(truth["completeness"]))}
+
+
+def _finite_or_none(value) -> float | None:
+    """JSON has no inf: a median beyond the completeness search radius is reported as null."""
+    return float(value) if np.isfinite(value) else None
 
 
 def report(directory: Path) -> Path:

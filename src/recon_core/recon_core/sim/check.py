@@ -1,0 +1,136 @@
+"""`recon sim check DIR`: is a generated dataset whole and are its labels sane?
+
+Integrity: every sample file of the manifest exists with its checksum, its arrays agree in
+length, labels lie in their ranges, no half-written file is left. Sanity: completeness labels
+must rise with coverage (Spearman against the visible-view count above ``min_coverage_rho`` in
+most files), and both splits must be present. It also tabulates, per held-out split and
+trajectory, how well the two heuristic baselines rank the true labels: the numbers a learned
+predictor has to beat.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from recon_core.metrics import spearman
+
+REQUIRED_ARRAYS = ("points", "normals", "view_positions", "view_quaternions", "camera",
+                   "incidence_indptr", "incidence_views", "accuracy_target", "completeness_target",
+                   "smith", "visible_count", "image_paths")
+
+
+@dataclass
+class CheckResult:
+    problems: list[str] = field(default_factory=list)
+    """What is wrong; empty for a sound dataset."""
+    files: dict[str, dict] = field(default_factory=dict)
+    """Per sample file: label statistics and the baselines' rank correlations."""
+    groups: dict[str, dict] = field(default_factory=dict)
+    """The same, averaged per "split/level/trajectory"."""
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def _file_stats(data) -> dict:
+    accuracy, completeness = data["accuracy_target"], data["completeness_target"]
+    smith, counts = data["smith"], data["visible_count"].astype(float)
+    return {"points": int(len(completeness)),
+            "labelled_fraction": float(np.isfinite(accuracy).mean()),
+            "completeness_mean": float(completeness.mean()),
+            "rho_smith_completeness": spearman(smith, completeness),
+            "rho_count_completeness": spearman(counts, completeness),
+            "rho_smith_accuracy": spearman(smith, accuracy),
+            "rho_count_accuracy": spearman(counts, accuracy)}
+
+
+def _file_problems(name: str, data) -> list[str]:
+    missing = [key for key in REQUIRED_ARRAYS if key not in data.files]
+    if missing:
+        return [f"{name}: missing arrays {missing}"]
+    n = len(data["points"])
+    problems = [f"{name}: {key} has {len(data[key])} entries for {n} points"
+                for key in ("normals", "accuracy_target", "completeness_target", "smith", "visible_count")
+                if len(data[key]) != n]
+    if len(data["incidence_indptr"]) != n + 1:
+        problems.append(f"{name}: incidence_indptr has {len(data['incidence_indptr'])} entries, not {n + 1}")
+    if problems:
+        return problems
+    accuracy, completeness = data["accuracy_target"], data["completeness_target"]
+    if not np.all(np.isnan(accuracy) | (accuracy > 0)):
+        problems.append(f"{name}: accuracy_target must be positive or NaN (no reconstructed point)")
+    if not np.all((completeness >= 0) & (completeness <= 1)):
+        problems.append(f"{name}: completeness_target outside [0, 1] or NaN")
+    if not np.all(np.isfinite(data["points"])) or not np.all(np.isfinite(data["smith"])):
+        problems.append(f"{name}: non-finite points or Smith values")
+    if np.any(np.diff(data["incidence_indptr"]) != data["visible_count"]):
+        problems.append(f"{name}: visible_count disagrees with the incidence lists")
+    if len(data["incidence_views"]) and data["incidence_views"].max() >= len(data["view_positions"]):
+        problems.append(f"{name}: incidence refers to views that do not exist")
+    return problems
+
+
+def check(directory: Path, min_coverage_rho: float = 0.2, min_share_reacting: float = 0.8) -> CheckResult:
+    """Verify the dataset in ``directory`` (see the module docstring)."""
+    directory = Path(directory)
+    result = CheckResult()
+    manifest_path = directory / "manifest.json"
+    if not manifest_path.exists():
+        result.problems.append(f"{manifest_path} is missing: the run has not finished "
+                               "(`recon sim generate` resumes it)")
+        return result
+    manifest = json.loads(manifest_path.read_text())
+    result.problems += [f"half-written file left behind: {p.relative_to(directory)}"
+                        for p in sorted(directory.rglob("*.partial.npz"))]
+    grouped: dict[str, list[dict]] = defaultdict(list)
+    for entry in manifest["samples"]:
+        path = directory / entry["file"]
+        if not path.exists():
+            result.problems.append(f"{entry['file']}: missing")
+            continue
+        if hashlib.sha256(path.read_bytes()).hexdigest() != entry["sha256"]:
+            result.problems.append(f"{entry['file']}: checksum differs from the manifest")
+            continue
+        with np.load(path) as data:
+            problems = _file_problems(entry["file"], data)
+            result.problems += problems
+            if problems:
+                continue
+            stats = _file_stats(data)
+        result.files[entry["file"]] = stats
+        grouped[f"{entry['split']}/{entry['level']}/{entry['trajectory']}"].append(stats)
+    splits = {entry["split"] for entry in manifest["samples"]}
+    if manifest["samples"] and manifest["config"].get("test_families") and splits != {"train", "test"}:
+        result.problems.append(f"splits present: {sorted(splits)}; expected train and test")
+    rhos = np.array([s["rho_count_completeness"] for s in result.files.values()])
+    reacting = float(np.mean(np.nan_to_num(rhos, nan=-1.0) > min_coverage_rho)) if len(rhos) else 0.0
+    if reacting < min_share_reacting:
+        result.problems.append(
+            f"completeness rises with the number of views in only {reacting:.0%} of the files "
+            f"(Spearman > {min_coverage_rho}; expected {min_share_reacting:.0%})")
+    for key, members in sorted(grouped.items()):
+        result.groups[key] = {name: float(np.nanmean([m[name] for m in members]))
+                              for name in members[0] if name != "points"}
+        result.groups[key]["files"] = len(members)
+    return result
+
+
+def format_table(result: CheckResult) -> str:
+    """The per-group statistics as a fixed-width table."""
+    header = (f"{'split/level/trajectory':<34}{'files':>6}{'labelled':>10}{'complete':>10}"
+              f"{'Smith-C':>9}{'count-C':>9}{'Smith-A':>9}{'count-A':>9}")
+    lines = [header, "-" * len(header)]
+    for key, g in result.groups.items():
+        lines.append(f"{key:<34}{g['files']:>6}{g['labelled_fraction']:>10.2f}{g['completeness_mean']:>10.2f}"
+                     f"{g['rho_smith_completeness']:>9.2f}{g['rho_count_completeness']:>9.2f}"
+                     f"{g['rho_smith_accuracy']:>9.2f}{g['rho_count_accuracy']:>9.2f}")
+    lines.append("labelled: share of points with a phase-1 label; complete: mean phase-2 label; "
+                 "X-C / X-A: Spearman of baseline X with the completeness / accuracy label")
+    return "\n".join(lines)
