@@ -187,6 +187,8 @@ def test_check_passes_a_sound_dataset_and_catches_a_corrupt_one(tiny, tmp_path):
     assert "train/fine/oblique" in done.stdout
     report = json.loads((out / "check.json").read_text())
     assert report["ok"] and len(report["files"]) == len(manifest["samples"])
+    images = sum(len(list(p.glob("*.png"))) for p in (out / "flights").glob("*/*/images"))
+    assert report["stage_seconds"]["images"] == images and report["stage_seconds"]["render"] > 0
 
     copy = tmp_path / "copy"
     copy.mkdir()

@@ -33,6 +33,8 @@ class CheckResult:
     """Per sample file: label statistics and the baselines' rank correlations."""
     groups: dict[str, dict] = field(default_factory=dict)
     """The same, averaged per "split/level/trajectory"."""
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+    """Worker seconds per stage summed over all flights (their timings.json), and the images."""
 
     @property
     def ok(self) -> bool:
@@ -115,11 +117,22 @@ def check(directory: Path, min_coverage_rho: float = 0.2, min_share_reacting: fl
         result.problems.append(
             f"completeness rises with the number of views in only {reacting:.0%} of the files "
             f"(Spearman > {min_coverage_rho}; expected {min_share_reacting:.0%})")
+    result.stage_seconds = stage_totals(directory)
     for key, members in sorted(grouped.items()):
         result.groups[key] = {name: float(np.nanmean([m[name] for m in members]))
                               for name in members[0] if name != "points"}
         result.groups[key]["files"] = len(members)
     return result
+
+
+def stage_totals(directory: Path) -> dict[str, float]:
+    """Sum of every flight's timings.json (pre-flights included): seconds per stage
+    (reconstruct_* split "reconstruct"), images rendered and points evaluated."""
+    totals: dict[str, float] = defaultdict(float)
+    for path in sorted(Path(directory).glob("flights/*/*/timings.json")):
+        for key, value in json.loads(path.read_text()).items():
+            totals[key] += value
+    return dict(totals)
 
 
 def format_table(result: CheckResult) -> str:

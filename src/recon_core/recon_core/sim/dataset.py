@@ -288,12 +288,13 @@ def load_reconstruction(directory: Path, camera: CameraModel) -> Reconstruction:
 
 
 def record_stage_time(flight: Path, stage: str, seconds: float, **extra) -> None:
-    """Add one stage's wall time to the flight's timings.json (what make bench and the README
-    quote)."""
+    """Add one stage's wall time, and its counts (``extra``), to the flight's timings.json
+    (what `recon sim check` sums and the README quotes). Both accumulate: a render resumed
+    after an interruption adds its images and seconds (an interrupted stage records nothing)."""
     path = flight / "timings.json"
     timings = json.loads(path.read_text()) if path.exists() else {}
-    timings[stage] = timings.get(stage, 0.0) + seconds
-    timings.update(extra)
+    for key, value in {stage: seconds, **extra}.items():
+        timings[key] = timings.get(key, 0) + value
     path.write_text(json.dumps(timings, indent=1))
 
 
