@@ -163,7 +163,7 @@ def cmd_sim_check(args: argparse.Namespace) -> int:
     if args.directory.is_dir():
         (args.directory / "check.json").write_text(json.dumps(
             {"ok": result.ok, "problems": result.problems, "stage_seconds": result.stage_seconds,
-             "groups": result.groups, "files": result.files}, indent=1))
+             "groups": result.groups, "flights": result.flights, "files": result.files}, indent=1))
     for problem in result.problems:
         print(f"problem: {problem}", file=sys.stderr)
     verdict = "ok" if result.ok else f"{len(result.problems)} problems"

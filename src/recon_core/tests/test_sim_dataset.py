@@ -189,6 +189,10 @@ def test_check_passes_a_sound_dataset_and_catches_a_corrupt_one(tiny, tmp_path):
     assert report["ok"] and len(report["files"]) == len(manifest["samples"])
     images = sum(len(list(p.glob("*.png"))) for p in (out / "flights").glob("*/*/images"))
     assert report["stage_seconds"]["images"] == images and report["stage_seconds"]["render"] > 0
+    completeness = np.load(out / "flights" / "residential_0" / "oblique" / "truth.npz")["completeness"]
+    threshold = manifest["config"]["completeness_threshold"]
+    recall = report["flights"]["residential_0/oblique"]["recall"]
+    assert np.isclose(recall, np.mean(completeness <= threshold))
 
     copy = tmp_path / "copy"
     copy.mkdir()

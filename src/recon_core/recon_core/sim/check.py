@@ -33,6 +33,8 @@ class CheckResult:
     """Per sample file: label statistics and the baselines' rank correlations."""
     groups: dict[str, dict] = field(default_factory=dict)
     """The same, averaged per "split/level/trajectory"."""
+    flights: dict[str, dict] = field(default_factory=dict)
+    """Per "scene/trajectory": the flight's quality.json (precision, recall, F-score, ...)."""
     stage_seconds: dict[str, float] = field(default_factory=dict)
     """Worker seconds per stage summed over all flights (their timings.json), and the images."""
 
@@ -107,6 +109,13 @@ def check(directory: Path, min_coverage_rho: float = 0.2, min_share_reacting: fl
                 continue
             stats = _file_stats(data)
         result.files[entry["file"]] = stats
+        flight = f"{entry['scene']}/{entry['trajectory']}"
+        quality = directory / "flights" / flight / "quality.json"
+        if flight not in result.flights:
+            if quality.exists():
+                result.flights[flight] = json.loads(quality.read_text())
+            else:
+                result.problems.append(f"flights/{flight}/quality.json: missing")
         grouped[f"{entry['split']}/{entry['level']}/{entry['trajectory']}"].append(stats)
     splits = {entry["split"] for entry in manifest["samples"]}
     if manifest["samples"] and manifest["config"].get("test_families") and splits != {"train", "test"}:

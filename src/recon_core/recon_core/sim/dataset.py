@@ -13,7 +13,8 @@ Layout of the output directory::
     manifest.json                  config, versions, one entry per sample file, checksums
     logs/generate.log
     scenes/<scene>/scene.ply, materials.npy, truth_samples.npz, proxy_<level>.ply
-    flights/<scene>/<trajectory>/images/*.png, views.json, recorded.json, recon/, truth.npz
+    flights/<scene>/<trajectory>/images/*.png, views.json, recorded.json, recon/, truth.npz,
+                                 quality.json (percentiles, precision, recall, F-score)
     samples/<scene>__<level>__<trajectory>.npz
 """
 
@@ -36,6 +37,7 @@ from tqdm import tqdm
 
 from recon_core.camera import CameraModel, ViewSet
 from recon_core.heuristics import smith_reconstructability
+from recon_core.metrics import quality_from_distances
 from recon_core.sampling import sample_surface
 from recon_core.sim.labels import accuracy_target, completeness_target, evaluate
 from recon_core.sim.proxies import make_proxy, proxy_from_points
@@ -346,6 +348,8 @@ def label_flight(out: Path, scene_spec: SceneSpec, spec: TrajectorySpec, config:
                             completeness=completeness)
         partial.rename(truth_path)
         record_stage_time(flight, "evaluate", time.perf_counter() - started, evaluated_points=len(points))
+    if not (flight / "quality.json").exists():
+        write_quality(flight / "quality.json", accuracy, completeness, config.completeness_threshold)
     entries = []
     for level in config.proxy_levels:
         target = out / "samples" / f"{scene.name}__{level}__{spec.name}.npz"
@@ -357,6 +361,16 @@ def label_flight(out: Path, scene_spec: SceneSpec, spec: TrajectorySpec, config:
             record_stage_time(flight, "label", time.perf_counter() - started)
         entries.append(_manifest_entry(out, target, scene_spec, level, spec, config))
     return entries
+
+
+def write_quality(path: Path, accuracy: np.ndarray, completeness: np.ndarray, threshold: float) -> None:
+    """The flight's summary: accuracy and completeness percentiles (m; null = beyond the
+    completeness search radius), precision, recall and F-score at ``threshold``."""
+    quality = dataclasses.asdict(quality_from_distances(accuracy, completeness, threshold))
+    for key in ("accuracy", "completeness"):
+        quality[f"{key}_percentiles_m"] = {str(q): (float(v) if np.isfinite(v) else None)
+                                           for q, v in quality.pop(key).items()}
+    path.write_text(json.dumps(quality, indent=1))
 
 
 def _write_samples(target: Path, proxy: trimesh.Trimesh, views: ViewSet, points: np.ndarray,
