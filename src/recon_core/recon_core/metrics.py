@@ -66,8 +66,11 @@ def quality_from_distances(accuracy_d: np.ndarray, completeness_d: np.ndarray,
                            threshold: float, percentiles=QUALITY_PERCENTILES
                            ) -> ReconstructionQuality:
     def pct(d):
-        return {int(q): float(np.percentile(d, q)) if len(d) else float("inf")
-                for q in percentiles}
+        if not len(d):
+            return {int(q): float("inf") for q in percentiles}
+        with np.errstate(invalid="ignore"):  # interpolating between two infs gives nan
+            values = np.nan_to_num(np.percentile(d, list(percentiles)), nan=np.inf)
+        return {int(q): float(v) for q, v in zip(percentiles, values)}
 
     precision = float(np.mean(accuracy_d <= threshold)) if len(accuracy_d) else 0.0
     recall = float(np.mean(completeness_d <= threshold)) if len(completeness_d) else 0.0

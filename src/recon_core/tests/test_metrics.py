@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from recon_core.metrics import reconstruction_quality, spearman
+from recon_core.metrics import quality_from_distances, reconstruction_quality, spearman
 
 
 def test_spearman_ranks_and_nan_handling():
@@ -24,3 +24,11 @@ def test_quality_on_shifted_cloud():
     assert q.accuracy[90] == pytest.approx(0.02, abs=0.005)
     assert q.completeness[95] > 0.05
     assert q.f_score == pytest.approx(2 * q.precision * q.recall / (q.precision + q.recall))
+
+
+def test_percentiles_beyond_the_search_radius_are_infinite_not_nan():
+    completeness = np.r_[np.linspace(0.0, 0.1, 60), np.full(40, np.inf)]  # 40 % never found
+    quality = quality_from_distances(np.linspace(0.0, 0.1, 50), completeness, threshold=0.05)
+    assert quality.completeness[70] == np.inf and quality.completeness[95] == np.inf
+    assert 0.0 < quality.accuracy[90] < 0.1
+    assert quality.recall == pytest.approx(0.3)

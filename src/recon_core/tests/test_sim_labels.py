@@ -3,7 +3,14 @@
 import numpy as np
 import trimesh
 
-from recon_core.sim.labels import ACCURACY_FLOOR_M, accuracy_target, completeness_target, evaluate
+from recon_core.sim.labels import (
+    ACCURACY_FLOOR_M,
+    accuracy_target,
+    completeness_target,
+    evaluate,
+    sky_exposed,
+)
+from recon_core.visibility import RayCaster
 
 
 def test_accuracy_is_the_exact_distance_to_the_true_surface():
@@ -39,3 +46,28 @@ def test_labels_rank_accurate_and_complete_regions_higher():
     completeness = np.array([0.01, 0.02, 0.01, 0.5])
     covered = completeness_target(proxy_points, truth_samples, completeness, radius=1.0, threshold=0.05)
     assert np.allclose(covered, [1.0, 0.5, 0.0])
+
+
+def test_surfaces_no_flight_can_see_are_not_truth_samples():
+    """Two touching houses on a ground that runs on under them (as in city models): the shared
+    wall and the ground underneath are hidden; roofs, outer walls and a narrow alley are not."""
+    ground = trimesh.creation.box(extents=(60.0, 60.0, 0.2))
+    ground.apply_translation([0.0, 0.0, -0.1])
+    west = trimesh.creation.box(extents=(10.0, 10.0, 10.0))
+    west.apply_translation([-5.0, 0.0, 5.0])
+    east = west.copy()
+    east.apply_translation([10.0, 0.0, 0.0])  # shares the wall x = 0 with the west house
+    north = west.copy()
+    north.apply_translation([0.0, 12.0, 0.0])  # a 2 m alley between it and the west house
+    mesh = trimesh.util.concatenate([ground, west, east, north])
+    points = np.array([
+        [-5.0, 0.0, 10.0],   # west roof
+        [-10.0, 0.0, 5.0],   # west outer wall
+        [0.0, 0.0, 5.0],     # the shared wall (west house's side)
+        [-5.0, 0.0, 0.0],    # ground under the west house
+        [-5.0, 6.0, 0.0],    # ground in the alley
+        [20.0, 20.0, 0.0],   # open ground
+    ])
+    normals = np.array([[0, 0, 1], [-1, 0, 0], [1, 0, 0], [0, 0, 1], [0, 0, 1], [0, 0, 1.0]])
+    exposed = sky_exposed(RayCaster(mesh), points, normals)
+    assert exposed.tolist() == [True, True, False, False, True, True]

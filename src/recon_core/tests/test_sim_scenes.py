@@ -296,6 +296,11 @@ def test_den_haag_crop_as_a_scene(den_haag_path):
     assert ground[:, :, 2].min() == pytest.approx(scene.ground_z)
     xmin, ymin, xmax, ymax = scene.extent
     assert xmin <= -50 and ymin <= -50 and xmax >= 50 and ymax >= 50
+    # The cropped terrain stops metres short of the extent; the true scene must still have a
+    # surface under every point the renderer shows, or the reconstructed ground there is an error.
+    x, y = np.meshgrid(np.linspace(xmin + 0.1, xmax - 0.1, 60), np.linspace(ymin + 0.1, ymax - 0.1, 60))
+    down = np.column_stack([x.ravel(), y.ravel(), np.full(x.size, 200.0)])
+    assert scene.mesh.ray.intersects_any(down, np.tile([0.0, 0.0, -1.0], (len(down), 1))).all()
     lat, lon, _ = scene.origin
     assert 52.0 < lat < 52.2 and 4.2 < lon < 4.4
     heights = np.array([h for _, h in scene.footprints])

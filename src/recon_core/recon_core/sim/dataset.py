@@ -39,7 +39,7 @@ from recon_core.camera import CameraModel, ViewSet
 from recon_core.heuristics import smith_reconstructability
 from recon_core.metrics import quality_from_distances
 from recon_core.sampling import sample_surface
-from recon_core.sim.labels import accuracy_target, completeness_target, evaluate
+from recon_core.sim.labels import accuracy_target, completeness_target, evaluate, sky_exposed
 from recon_core.sim.proxies import make_proxy, proxy_from_points
 from recon_core.sim.reconstruct import Reconstruction, ReconstructionConfig, inside_extent, reconstruct
 from recon_core.sim.render import (
@@ -201,8 +201,11 @@ def build_scene(out: Path, spec: SceneSpec, config: SimConfig) -> None:
         scene.mesh.export(directory / "scene.ply")
     if not (directory / "truth_samples.npz").exists():
         truth = sample_surface(scene.mesh, config.truth_spacing, seed=config.seed)
-        np.savez_compressed(directory / "truth_samples.npz", positions=truth.positions,
-                            normals=truth.normals, faces=truth.face_index)
+        seen = sky_exposed(RayCaster(scene.mesh), truth.positions, truth.normals)
+        log.info("scene %s: %d true-surface samples, %d hidden from the sky dropped",
+                 spec.name, int(seen.sum()), int((~seen).sum()))
+        np.savez_compressed(directory / "truth_samples.npz", positions=truth.positions[seen],
+                            normals=truth.normals[seen], faces=truth.face_index[seen])
     for level in config.proxy_levels:
         target = directory / f"proxy_{level}.ply"
         if target.exists():

@@ -756,7 +756,9 @@ def scene_from_cityjson(path: str | Path, crop_size: float | None = None, crop=N
     The model's own terrain (TINRelief and the like) becomes GROUND, cut into triangles of at
     most GROUND_MAX_EDGE_M; a model without terrain gets a flat ground plane at its lowest point.
     Building bases in real models sit up to metres above the lowest point, so a flat plane
-    under a model that has terrain would leave gaps under walls.
+    under a model that has terrain would leave gaps under walls. Where a cropped terrain stops
+    short of the extent, the flat plane fills the rest: the renderer shows ground there, and a
+    true scene without it would count every reconstructed point of it as metres off.
     """
     model = load_scene(path, crop=crop, crop_size=crop_size)
     objects = read_cityjson(path).get("CityObjects", {})
@@ -777,22 +779,29 @@ def scene_from_cityjson(path: str | Path, crop_size: float | None = None, crop=N
         w = h = 0.0
     extent = (min(lo[0], -0.5 * w), min(lo[1], -0.5 * h), max(hi[0], 0.5 * w), max(hi[1], 0.5 * h))
 
+    footprints = _cityjson_footprints(mesh, model.face_object, ~terrain, ground_z)
     parts = _Parts()
     solid = np.nonzero(~terrain)[0]
     parts.add(mesh.vertices, mesh.faces[solid], materials[solid])
+    covered = [polygon for polygon, _ in footprints]
     if terrain.any():
         v, f, _ = refine(mesh.vertices, mesh.faces[terrain], GROUND_MAX_EDGE_M)
         parts.add(v, f, GROUND)
-    else:
-        parts.add_mesh(ground_plane(extent, ground_z), GROUND)
+        covered.append(_horizontal_cover(mesh.vertices, mesh.faces[terrain]))
+    parts.add_mesh(ground_plane(extent, ground_z, holes=covered), GROUND)
     scene_mesh, face_material = parts.build()
-    footprints = _cityjson_footprints(mesh, model.face_object, ~terrain, ground_z)
     stem = Path(path).name.split(".")[0]
     label = f"_{int(crop_size)}m" if crop_size is not None else ("_crop" if crop is not None else "")
     return SimScene(name=f"{stem}{label}", family="cityjson", seed=0, mesh=scene_mesh,
                     face_material=face_material, footprints=footprints,
                     origin=tuple(float(v) for v in model.origin),
                     extent=tuple(float(v) for v in extent), ground_z=ground_z)
+
+
+def _horizontal_cover(vertices: np.ndarray, faces: np.ndarray):
+    """The area that triangles cover seen from above (vertical ones cover nothing)."""
+    triangles = shapely.polygons(vertices[faces][:, :, :2])
+    return shapely.union_all(triangles[shapely.area(triangles) > 1e-6]).buffer(0.01).buffer(-0.01)
 
 
 def _cityjson_footprints(mesh: trimesh.Trimesh, face_object, solid: np.ndarray,
