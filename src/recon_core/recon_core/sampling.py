@@ -19,6 +19,10 @@ class SamplePoints:
     def __len__(self) -> int:
         return len(self.positions)
 
+    def subset(self, keep: np.ndarray) -> SamplePoints:
+        """The points selected by a boolean mask or an index array."""
+        return SamplePoints(self.positions[keep], self.normals[keep], self.face_index[keep])
+
 
 def sample_surface(mesh: trimesh.Trimesh, spacing: float, seed: int = 0,
                    max_points: int = 2_000_000) -> SamplePoints:

@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 import pytest
+from helpers import touching_houses_on_terrain
 
 from recon_core.data import DEN_HAAG
 from recon_core.sim import dataset
@@ -38,6 +39,18 @@ def facade_recall(out, scene: str, trajectory: str, threshold: float) -> float:
     facade = (np.abs(samples["normals"][:, 2]) < 0.3) & (material != GROUND) & (material != VEGETATION)
     completeness = np.load(out / "flights" / scene / trajectory / "truth.npz")["completeness"]
     return float(np.mean(completeness[facade] <= threshold))
+
+
+def test_proxy_samples_leave_out_what_the_proxy_hides():
+    samples = dataset.proxy_samples(touching_houses_on_terrain(), spacing=1.0, seed=0)
+    x, y, z = samples.positions.T
+    under_houses = (z < 0.5) & (
+        ((np.abs(x) > 0.5) & (np.abs(x) < 9.5) & (np.abs(y) < 4.5))  # the west and east houses
+        | ((x > -9.5) & (x < -0.5) & (y > 7.5) & (y < 16.5)))  # the north one
+    shared_wall = (np.abs(x) < 0.05) & (y > -4.5) & (y < 4.5) & (z > 0.5) & (z < 9.5)
+    assert not under_houses.any() and not shared_wall.any()
+    assert ((z > 9.9) & (np.abs(x) < 9.5)).sum() > 250  # the three roofs, 300 m2
+    assert (z < 0.5).sum() > 2500  # the open terrain, ~3,300 m2
 
 
 def test_manifest_lists_every_sample_file_with_its_checksum(tiny):

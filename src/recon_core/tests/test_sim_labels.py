@@ -2,6 +2,7 @@
 
 import numpy as np
 import trimesh
+from helpers import touching_houses_on_terrain
 
 from recon_core.sim.labels import (
     ACCURACY_FLOOR_M,
@@ -49,25 +50,16 @@ def test_labels_rank_accurate_and_complete_regions_higher():
 
 
 def test_surfaces_no_flight_can_see_are_not_truth_samples():
-    """Two touching houses on a ground that runs on under them (as in city models): the shared
-    wall and the ground underneath are hidden; roofs, outer walls and a narrow alley are not."""
-    ground = trimesh.creation.box(extents=(60.0, 60.0, 0.2))
-    ground.apply_translation([0.0, 0.0, -0.1])
-    west = trimesh.creation.box(extents=(10.0, 10.0, 10.0))
-    west.apply_translation([-5.0, 0.0, 5.0])
-    east = west.copy()
-    east.apply_translation([10.0, 0.0, 0.0])  # shares the wall x = 0 with the west house
-    north = west.copy()
-    north.apply_translation([0.0, 12.0, 0.0])  # a 2 m alley between it and the west house
-    mesh = trimesh.util.concatenate([ground, west, east, north])
+    """The shared wall and the terrain under the houses are hidden; roofs, outer walls, the
+    alley and open ground are not."""
     points = np.array([
         [-5.0, 0.0, 10.0],   # west roof
         [-10.0, 0.0, 5.0],   # west outer wall
         [0.0, 0.0, 5.0],     # the shared wall (west house's side)
-        [-5.0, 0.0, 0.0],    # ground under the west house
-        [-5.0, 6.0, 0.0],    # ground in the alley
-        [20.0, 20.0, 0.0],   # open ground
+        [-5.0, 0.0, 0.0],    # terrain under the west house
+        [-5.0, 6.0, 0.0],    # terrain in the alley
+        [20.0, 20.0, 0.0],   # open terrain
     ])
     normals = np.array([[0, 0, 1], [-1, 0, 0], [1, 0, 0], [0, 0, 1], [0, 0, 1], [0, 0, 1.0]])
-    exposed = sky_exposed(RayCaster(mesh), points, normals)
+    exposed = sky_exposed(RayCaster(touching_houses_on_terrain()), points, normals)
     assert exposed.tolist() == [True, True, False, False, True, True]

@@ -38,7 +38,7 @@ from tqdm import tqdm
 from recon_core.camera import CameraModel, ViewSet
 from recon_core.heuristics import smith_reconstructability
 from recon_core.metrics import quality_from_distances
-from recon_core.sampling import sample_surface
+from recon_core.sampling import SamplePoints, sample_surface
 from recon_core.sim.labels import accuracy_target, completeness_target, evaluate, sky_exposed
 from recon_core.sim.proxies import make_proxy, proxy_from_points
 from recon_core.sim.reconstruct import Reconstruction, ReconstructionConfig, inside_extent, reconstruct
@@ -204,8 +204,9 @@ def build_scene(out: Path, spec: SceneSpec, config: SimConfig) -> None:
         seen = sky_exposed(RayCaster(scene.mesh), truth.positions, truth.normals)
         log.info("scene %s: %d true-surface samples, %d hidden from the sky dropped",
                  spec.name, int(seen.sum()), int((~seen).sum()))
-        np.savez_compressed(directory / "truth_samples.npz", positions=truth.positions[seen],
-                            normals=truth.normals[seen], faces=truth.face_index[seen])
+        truth = truth.subset(seen)
+        np.savez_compressed(directory / "truth_samples.npz", positions=truth.positions,
+                            normals=truth.normals, faces=truth.face_index)
     for level in config.proxy_levels:
         target = directory / f"proxy_{level}.ply"
         if target.exists():
@@ -376,11 +377,21 @@ def write_quality(path: Path, accuracy: np.ndarray, completeness: np.ndarray, th
     path.write_text(json.dumps(quality, indent=1))
 
 
+def proxy_samples(proxy: trimesh.Trimesh, spacing: float, seed: int,
+                  caster: RayCaster | None = None) -> SamplePoints:
+    """The proxy's sample points that some flight could see. What the proxy itself hides from
+    the sky (terrain running on under its buildings, party walls) carries nothing to learn."""
+    samples = sample_surface(proxy, spacing, seed=seed)
+    caster = caster or RayCaster(proxy)
+    return samples.subset(sky_exposed(caster, samples.positions, samples.normals))
+
+
 def _write_samples(target: Path, proxy: trimesh.Trimesh, views: ViewSet, points: np.ndarray,
                    accuracy: np.ndarray, truth_positions: np.ndarray, completeness: np.ndarray,
                    flight: Path, config: SimConfig) -> None:
-    samples = sample_surface(proxy, config.sample_spacing, seed=config.seed)
-    visibility = compute_visibility(samples.positions, samples.normals, views, RayCaster(proxy),
+    caster = RayCaster(proxy)
+    samples = proxy_samples(proxy, config.sample_spacing, config.seed, caster)
+    visibility = compute_visibility(samples.positions, samples.normals, views, caster,
                                     VisibilityConfig(max_range=config.max_range))
     smith = smith_reconstructability(samples.positions, samples.normals, views.positions, visibility)
     images = sorted(str(p.relative_to(target.parents[1])) for p in (flight / "images").glob("*.png"))
