@@ -31,9 +31,19 @@ within it gets inf (10x the largest completeness threshold in use; the search is
 speed, see metrics.nearest_distances)."""
 ACCURACY_FLOOR_M = 0.005
 """Accuracies below this count as this, so R stays finite on exact points."""
-SKY_ELEVATIONS_DEG = (30.0, 50.0, 70.0, 90.0)
-"""Elevations of the rays that test whether a true-surface sample can be seen from the air
-(12 azimuths each, one ray at the zenith): a drone above the scene sees it from about these."""
+SKY_ELEVATIONS_DEG = (30.0, 50.0, 70.0)
+"""Elevations of the rays that test whether a surface sample can be seen from the air (12
+azimuths each, plus one ray at the zenith): a drone above the scene sees it from about these."""
+
+
+def _sky_directions() -> np.ndarray:
+    elevation, azimuth = np.meshgrid(np.radians(SKY_ELEVATIONS_DEG), np.radians(np.arange(0.0, 360.0, 30.0)))
+    ring = np.column_stack([(np.cos(elevation) * np.cos(azimuth)).ravel(),
+                            (np.cos(elevation) * np.sin(azimuth)).ravel(), np.sin(elevation).ravel()])
+    return np.vstack([[0.0, 0.0, 1.0], ring])
+
+
+SKY_DIRECTIONS = _sky_directions()
 
 
 @dataclass
@@ -52,22 +62,18 @@ class GroundTruth:
 
 def sky_exposed(caster, positions: np.ndarray, normals: np.ndarray,
                 offset_m: float = 0.02) -> np.ndarray:
-    """Which true-surface samples some ray into the sky leaves without hitting the scene.
+    """Which surface samples some ray into the sky (SKY_DIRECTIONS) leaves without hitting
+    the mesh of ``caster`` (a visibility.RayCaster).
 
     The others (party walls between touching buildings, terrain running on under buildings,
-    the inside of overlapping crowns) no flight can see, so as completeness samples they would
-    count as misses of every plan. ``caster`` is a visibility.RayCaster of the true mesh.
+    the inside of overlapping crowns) no flight can see: as completeness samples they would
+    count as misses of every plan, as proxy samples they would teach nothing.
     """
     positions = np.asarray(positions, float).reshape(-1, 3)
     normals = np.asarray(normals, float).reshape(-1, 3)
-    directions = [np.array([0.0, 0.0, 1.0])]
-    for elevation in np.radians([e for e in SKY_ELEVATIONS_DEG if e < 90.0]):
-        for azimuth in np.radians(np.arange(0.0, 360.0, 30.0)):
-            directions.append(np.array([np.cos(elevation) * np.cos(azimuth),
-                                        np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]))
     origins = positions + offset_m * normals
     exposed = np.zeros(len(positions), dtype=bool)
-    for direction in directions:
+    for direction in SKY_DIRECTIONS:
         todo = np.flatnonzero(~exposed & (normals @ direction > 0.0))  # rays leave the front side
         if len(todo):
             exposed[todo] = ~caster.occluded(origins[todo], np.tile(direction, (len(todo), 1)),
