@@ -15,18 +15,18 @@ from pathlib import Path
 
 import numpy as np
 
-from recon_core.camera import CameraModel, ViewSet
 from recon_core.data import DEN_HAAG
-from recon_core.frames import gimbal_to_optical
-from recon_core.heuristics import smith_reconstructability
-from recon_core.mavlink_client import MissionClient, free_udp_port
-from recon_core.meshes import load_scene
-from recon_core.mission import viewpoints_to_waypoints, waypoints_to_raw_items
+from recon_core.flight.mavlink_client import MissionClient, free_udp_port
+from recon_core.flight.mission import viewpoints_to_waypoints, waypoints_to_raw_items
+from recon_core.flight.vehicle_sim import SimulatedVehicle
+from recon_core.geometry.camera import CameraModel, ViewSet
+from recon_core.geometry.frames import gimbal_to_optical
+from recon_core.geometry.meshes import load_scene
+from recon_core.geometry.sampling import sample_surface
+from recon_core.geometry.visibility import RayCaster, VisibilityConfig, candidate_pairs, compute_visibility
 from recon_core.planning import PlanningContext, PlanRequest, plan_acquisition
 from recon_core.planning.oblique import ObliqueGridConfig
-from recon_core.sampling import sample_surface
-from recon_core.vehicle_sim import SimulatedVehicle
-from recon_core.visibility import RayCaster, VisibilityConfig, candidate_pairs, compute_visibility
+from recon_core.prediction.heuristics import smith_reconstructability
 
 REPO = Path(__file__).resolve().parents[1]
 

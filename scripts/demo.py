@@ -47,10 +47,10 @@ def run(args: argparse.Namespace) -> dict:
     import rclpy
     from rclpy.action import ActionClient
 
-    from recon_core.frames import geodetic_to_enu
+    from recon_core.flight.mavlink_client import free_udp_port
+    from recon_core.geometry.frames import geodetic_to_enu
+    from recon_core.geometry.meshes import load_scene
     from recon_core.graph_launcher import NodeGraph, read_graph_config
-    from recon_core.mavlink_client import free_udp_port
-    from recon_core.meshes import load_scene
     from recon_core.msgconv import viewpoints_from_msg
     from recon_interfaces.action import ExecuteMission, PlanAcquisition
 
@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> dict:
           f"{scene.building_count} buildings; vehicle on udp {port}; ROS_DOMAIN_ID={domain_id}")
     lat, lon, alt = scene.origin
     vehicle = subprocess.Popen(
-        [sys.executable, "-m", "recon_core.vehicle_sim", "--port", str(port),
+        [sys.executable, "-m", "recon_core.flight.vehicle_sim", "--port", str(port),
          "--home", f"{lat},{lon},{alt}", "--speed", str(args.speed),
          "--speedup", str(args.speedup), "--photo-log", str(out / "photo_log.json")],
         stdout=open(out / "vehicle.log", "w"), stderr=subprocess.STDOUT)

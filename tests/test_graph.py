@@ -19,14 +19,14 @@ import yaml
 from mavlink_relay import MavlinkRelay
 from ros_helpers import DEN_HAAG, REPO
 
-from recon_core.camera import ViewSet
-from recon_core.frames import geodetic_to_enu, optical_to_gimbal
+from recon_core.flight.mavlink_client import MissionClient, free_udp_port, from_mavsdk_item
+from recon_core.flight.mission import mission_differences
+from recon_core.flight.vehicle_sim import SimulatedVehicle
+from recon_core.geometry.camera import ViewSet
+from recon_core.geometry.frames import geodetic_to_enu, optical_to_gimbal
+from recon_core.geometry.meshes import load_scene
 from recon_core.graph_launcher import NodeGraph, read_graph_config
-from recon_core.mavlink_client import MissionClient, free_udp_port, from_mavsdk_item
-from recon_core.meshes import load_scene
-from recon_core.mission import mission_differences
 from recon_core.msgconv import fill_viewpoints, viewpoints_from_msg
-from recon_core.vehicle_sim import SimulatedVehicle
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
@@ -210,7 +210,7 @@ def test_bridge_lifecycle_transitions(graph):
 
 
 def load_camera():
-    from recon_core.camera import CameraModel
+    from recon_core.geometry.camera import CameraModel
 
     return CameraModel.from_hfov(800, 600, 70.0)
 

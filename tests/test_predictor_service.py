@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from ros_helpers import DEN_HAAG, NodeProcess, wait_for
 
-from recon_core.camera import CameraModel, ViewSet
-from recon_core.frames import gimbal_to_optical
+from recon_core.geometry.camera import CameraModel, ViewSet
+from recon_core.geometry.frames import gimbal_to_optical
 from recon_core.msgconv import fill_camera, float32_field
 
 CAMERA = CameraModel.from_hfov(800, 600, 70.0)

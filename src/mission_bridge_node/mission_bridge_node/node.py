@@ -24,16 +24,16 @@ from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import NavSatFix, NavSatStatus
 
-from recon_core.exports import export_plan
-from recon_core.frames import geodetic_to_enu
-from recon_core.mavlink_client import LinkError, MavlinkClientError, MissionClient
-from recon_core.mission import (
+from recon_core.flight.exports import export_plan
+from recon_core.flight.mavlink_client import LinkError, MavlinkClientError, MissionClient
+from recon_core.flight.mission import (
     MissionLimits,
     validate_mission,
     viewpoints_done,
     viewpoints_to_waypoints,
     waypoints_to_raw_items,
 )
+from recon_core.geometry.frames import geodetic_to_enu
 from recon_core.msgconv import mesh_from_msg, viewpoints_from_msg
 from recon_core.planning.constraints import FlightConstraints, SafetyChecker, polygon_from_flat
 from recon_interfaces.action import ExecuteMission

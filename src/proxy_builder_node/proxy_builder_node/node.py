@@ -16,9 +16,9 @@ from std_msgs.msg import ColorRGBA
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
-from recon_core.meshes import SceneLoadError
+from recon_core.geometry.meshes import SceneLoadError
+from recon_core.geometry.proxy import LEVELS, Proxy, proxy_from_file
 from recon_core.msgconv import fill_mesh, float32_field
-from recon_core.proxy import LEVELS, Proxy, proxy_from_file
 from recon_interfaces.msg import ProxyMesh, SamplePoints
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 
 from recon_core.errors import PlanningError, PredictionError
-from recon_core.meshes import SceneLoadError, load_scene
-from recon_core.predictors import PREDICTORS, PredictionEngine
-from recon_core.sampling import sample_surface
-from recon_core.views_io import load_views
+from recon_core.geometry.meshes import SceneLoadError, load_scene
+from recon_core.geometry.sampling import sample_surface
+from recon_core.geometry.views_io import load_views
+from recon_core.prediction.predictors import PREDICTORS, PredictionEngine
 
 
 def _crop_arg(text: str) -> tuple[float, float, float, float]:
@@ -78,8 +78,8 @@ def _xyz_arg(text: str) -> tuple[float, float, float]:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    from recon_core.camera import CameraModel
-    from recon_core.exports import export_plan
+    from recon_core.flight.exports import export_plan
+    from recon_core.geometry.camera import CameraModel
     from recon_core.planning import PlanningContext, PlanRequest, plan_acquisition
     from recon_core.planning.constraints import FlightConstraints
     from recon_core.planning.oblique import ObliqueGridConfig
@@ -123,7 +123,7 @@ def cmd_graph(args: argparse.Namespace) -> int:
 
 
 def cmd_vehicle_sim(args: argparse.Namespace) -> int:
-    from recon_core import vehicle_sim
+    from recon_core.flight import vehicle_sim
 
     return vehicle_sim.main(args.simulator_args, prog="recon vehicle-sim")
 

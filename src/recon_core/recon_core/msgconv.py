@@ -13,7 +13,7 @@ import array
 import numpy as np
 import trimesh
 
-from recon_core.camera import CameraModel, ViewSet
+from recon_core.geometry.camera import CameraModel, ViewSet
 
 
 def float32_field(values) -> array.array:

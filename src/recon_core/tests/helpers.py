@@ -3,8 +3,8 @@
 import numpy as np
 import trimesh
 
-from recon_core.camera import CameraModel, ViewSet
-from recon_core.frames import look_at
+from recon_core.geometry.camera import CameraModel, ViewSet
+from recon_core.geometry.frames import look_at
 
 
 def ground_plane(size=200.0):

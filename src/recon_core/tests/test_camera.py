@@ -3,8 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from recon_core.camera import CameraModel, ViewSet
-from recon_core.frames import gimbal_to_optical
+from recon_core.geometry.camera import CameraModel, ViewSet
+from recon_core.geometry.frames import gimbal_to_optical
 
 
 def test_from_hfov_and_fovs():

@@ -6,7 +6,7 @@ import numpy as np
 import trimesh
 from helpers import views_on_arc
 
-from recon_core.views_io import save_views
+from recon_core.geometry.views_io import save_views
 
 
 def run_cli(*args):
@@ -51,9 +51,9 @@ def test_predict_reports_bad_input(tmp_path):
 
 
 def test_plan_writes_every_export_of_a_safe_plan(tmp_path):
-    from recon_core.mavlink_client import MissionClient
-    from recon_core.mission import mission_item_count
-    from recon_core.views_io import load_views
+    from recon_core.flight.mavlink_client import MissionClient
+    from recon_core.flight.mission import mission_item_count
+    from recon_core.geometry.views_io import load_views
 
     scene = trimesh.util.concatenate([
         trimesh.creation.box((120, 120, 1)).apply_translation([0, 0, -0.5]),

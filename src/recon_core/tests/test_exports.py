@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from recon_core.camera import CameraModel, ViewSet
-from recon_core.exports import export_plan
-from recon_core.frames import enu_to_geodetic, gimbal_to_optical, look_at
-from recon_core.mission import mission_item_count
-from recon_core.views_io import load_views
+from recon_core.flight.exports import export_plan
+from recon_core.flight.mission import mission_item_count
+from recon_core.geometry.camera import CameraModel, ViewSet
+from recon_core.geometry.frames import enu_to_geodetic, gimbal_to_optical, look_at
+from recon_core.geometry.views_io import load_views
 
 ORIGIN = (48.1351, 11.5820, 519.0)  # Munich
 CAMERA = CameraModel(1200, 800, fx=1000.0, fy=1010.0, cx=601.5, cy=398.25)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from helpers import views_looking_at
 
-from recon_core.features import FEATURE_NAMES, point_view_features, tangent_frame
+from recon_core.prediction.features import FEATURE_NAMES, point_view_features, tangent_frame
 
 
 def test_features_on_hand_computed_case():

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from recon_core import frames
+from recon_core.geometry import frames
 
 RNG = np.random.default_rng(7)
 

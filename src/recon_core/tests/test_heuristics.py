@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from helpers import ground_plane, views_on_arc
 
-from recon_core.heuristics import SmithConfig, smith_reconstructability, visible_view_count
-from recon_core.visibility import RayCaster, Visibility, compute_visibility
+from recon_core.geometry.visibility import RayCaster, Visibility, compute_visibility
+from recon_core.prediction.heuristics import SmithConfig, smith_reconstructability, visible_view_count
 
 UP = np.array([[0.0, 0.0, 1.0]])
 POINT = np.zeros((1, 3))

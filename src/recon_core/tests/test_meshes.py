@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from recon_core.meshes import (
+from recon_core.geometry.meshes import (
     SceneLoadError,
     box_proxy_from_footprints,
     load_cityjson,

@@ -7,9 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from recon_core.camera import CameraModel, ViewSet
-from recon_core.frames import geodetic_to_enu, gimbal_to_optical, look_at
-from recon_core.mission import (
+from recon_core.flight.mission import (
     MissionLimits,
     MissionWaypoint,
     RawMissionItem,
@@ -20,6 +18,8 @@ from recon_core.mission import (
     viewpoints_to_waypoints,
     waypoints_to_raw_items,
 )
+from recon_core.geometry.camera import CameraModel, ViewSet
+from recon_core.geometry.frames import geodetic_to_enu, gimbal_to_optical, look_at
 from recon_core.planning.constraints import FlightConstraints, SafetyChecker
 
 ORIGIN = (52.0705, 4.3007, 3.5)  # The Hague, origin altitude 3.5 m

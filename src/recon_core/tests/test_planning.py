@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from recon_core.camera import CameraModel, ViewSet
 from recon_core.errors import PlanningError, PlanningErrorCode
-from recon_core.frames import gimbal_to_optical, look_at, optical_to_gimbal
+from recon_core.geometry.camera import CameraModel, ViewSet
+from recon_core.geometry.frames import gimbal_to_optical, look_at, optical_to_gimbal
 from recon_core.planning import PLANNERS, PlanningContext, PlanRequest, Progress, plan_acquisition
 from recon_core.planning.constraints import FlightConstraints, SafetyChecker, polygon_from_flat
 from recon_core.planning.oblique import ObliqueGridConfig, grid_stations, plan_oblique_grid

@@ -4,14 +4,14 @@ from helpers import ground_plane, views_on_arc
 
 from recon_core.errors import PredictionError
 from recon_core.errors import PredictionErrorCode as Code
-from recon_core.predictors import (
+from recon_core.geometry.sampling import sample_surface
+from recon_core.prediction.predictors import (
     PREDICTORS,
     PredictionEngine,
     RequestLimits,
     parse_request,
     register_predictor,
 )
-from recon_core.sampling import sample_surface
 
 CAMERA = {"width": 800, "height": 600, "fx": 700.0, "fy": 700.0, "cx": 400.0, "cy": 300.0}
 GOOD = dict(points_flat=[0, 0, 0], normals_flat=[0, 0, 2], view_positions_flat=[0, 0, 30],

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from recon_core.sampling import sample_surface
+from recon_core.geometry.sampling import sample_surface
 
 
 def test_spacing_sets_density_and_spread():

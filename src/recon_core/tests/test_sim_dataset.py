@@ -137,9 +137,9 @@ def test_errors_shrink_without_pose_noise(tmp_path, tiny):
     draws of the recorded poses (one draw can be lucky; the mean is not)."""
     import trimesh
 
+    from recon_core.geometry.views_io import load_views
     from recon_core.sim.reconstruct import reconstruct
     from recon_core.sim.render import POSE_NOISE_PRESETS, perturb_poses
-    from recon_core.views_io import load_views
 
     out, _, _ = tiny
     flight = out / "flights/residential_0/nadir"

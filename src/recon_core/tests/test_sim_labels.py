@@ -4,6 +4,7 @@ import numpy as np
 import trimesh
 from helpers import touching_houses_on_terrain
 
+from recon_core.geometry.visibility import RayCaster
 from recon_core.sim.labels import (
     ACCURACY_FLOOR_M,
     accuracy_target,
@@ -11,7 +12,6 @@ from recon_core.sim.labels import (
     evaluate,
     sky_exposed,
 )
-from recon_core.visibility import RayCaster
 
 
 def test_accuracy_is_the_exact_distance_to_the_true_surface():

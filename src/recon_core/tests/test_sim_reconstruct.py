@@ -13,8 +13,8 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from shapely.geometry import box
 
-from recon_core.camera import CameraModel, ViewSet
-from recon_core.frames import gimbal_to_optical, look_at
+from recon_core.geometry.camera import CameraModel, ViewSet
+from recon_core.geometry.frames import gimbal_to_optical, look_at
 from recon_core.sim import scenes
 from recon_core.sim.reconstruct import (
     ReconstructionConfig,

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from recon_core.camera import CameraModel
-from recon_core.frames import gimbal_to_optical, look_at
+from recon_core.geometry.camera import CameraModel
+from recon_core.geometry.frames import gimbal_to_optical, look_at
 from recon_core.sim.render import (
     POSE_NOISE_PRESETS,
     ImageDegradation,
@@ -134,7 +134,7 @@ def test_degradations_change_the_image_and_none_keeps_it_clean():
 
 
 def test_recorded_poses_have_the_preset_noise():
-    from recon_core.camera import ViewSet
+    from recon_core.geometry.camera import ViewSet
 
     n = 4000
     views = ViewSet(np.zeros((n, 3)), np.tile(gimbal_to_optical(0.0, -90.0), (n, 1, 1)), CAMERA)

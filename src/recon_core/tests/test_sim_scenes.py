@@ -8,7 +8,7 @@ import shapely
 import trimesh
 from shapely.geometry import Polygon, box
 
-from recon_core.sampling import sample_surface
+from recon_core.geometry.sampling import sample_surface
 from recon_core.sim.proxies import LEVELS, make_proxy, proxy_from_points
 from recon_core.sim.scenes import (
     FACADE,

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from recon_core.camera import CameraModel
+from recon_core.geometry.camera import CameraModel
+from recon_core.geometry.views_io import save_views
 from recon_core.sim.scenes import generate_scene
 from recon_core.sim.trajectories import TrajectorySpec, make_trajectory
-from recon_core.views_io import save_views
 
 CAMERA = CameraModel.from_hfov(400, 300, 70.0)
 

@@ -12,15 +12,15 @@ import time
 import pymap3d
 import pytest
 
-from recon_core.exports import write_qgc_plan
-from recon_core.mavlink_client import LinkError, MissionClient, UploadError, free_udp_port
-from recon_core.mission import (
+from recon_core.flight.exports import write_qgc_plan
+from recon_core.flight.mavlink_client import LinkError, MissionClient, UploadError, free_udp_port
+from recon_core.flight.mission import (
     MissionWaypoint,
     mission_differences,
     mission_item_count,
     waypoints_to_raw_items,
 )
-from recon_core.vehicle_sim import SimulatedVehicle
+from recon_core.flight.vehicle_sim import SimulatedVehicle
 
 HOME = (52.0787, 4.2889, 3.0)
 SPEEDUP = 20.0
@@ -179,7 +179,7 @@ def test_vehicle_lost_before_upload_fails_cleanly_and_a_new_vehicle_works(port):
 
 def test_command_line_simulator_writes_its_photo_log(port, tmp_path):
     photo_log = tmp_path / "photos.json"
-    command = [sys.executable, "-m", "recon_core.vehicle_sim", "--port", str(port),
+    command = [sys.executable, "-m", "recon_core.flight.vehicle_sim", "--port", str(port),
                "--home", ",".join(map(str, HOME)), "--speed", "10", "--speedup", str(SPEEDUP),
                "--photo-log", str(photo_log)]
     simulator = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,

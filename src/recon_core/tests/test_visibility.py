@@ -2,9 +2,9 @@ import numpy as np
 import trimesh
 from helpers import ground_plane, views_looking_at, views_on_arc
 
-from recon_core.camera import CameraModel, ViewSet
-from recon_core.frames import gimbal_to_optical
-from recon_core.visibility import RayCaster, Visibility, VisibilityConfig, compute_visibility
+from recon_core.geometry.camera import CameraModel, ViewSet
+from recon_core.geometry.frames import gimbal_to_optical
+from recon_core.geometry.visibility import RayCaster, Visibility, VisibilityConfig, compute_visibility
 
 UP = np.array([[0.0, 0.0, 1.0]])
 

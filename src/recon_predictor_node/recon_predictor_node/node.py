@@ -16,12 +16,12 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from recon_core.errors import PredictionError, PredictionErrorCode
-from recon_core.meshes import SceneLoadError, load_scene
+from recon_core.geometry.meshes import SceneLoadError, load_scene
+from recon_core.geometry.sampling import SamplePoints as CoreSamples
+from recon_core.geometry.sampling import sample_surface
+from recon_core.geometry.visibility import VisibilityConfig
 from recon_core.msgconv import camera_to_dict, float32_field, mesh_from_msg, read_flat, uint32_field
-from recon_core.predictors import PREDICTORS, PredictionEngine, RequestLimits, parse_request
-from recon_core.sampling import SamplePoints as CoreSamples
-from recon_core.sampling import sample_surface
-from recon_core.visibility import VisibilityConfig
+from recon_core.prediction.predictors import PREDICTORS, PredictionEngine, RequestLimits, parse_request
 from recon_interfaces.msg import ProxyMesh, ReconstructabilityMap, SamplePoints
 from recon_interfaces.srv import PredictReconstructability
 

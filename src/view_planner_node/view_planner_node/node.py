@@ -22,8 +22,8 @@ from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-from recon_core.camera import CameraModel
 from recon_core.errors import PlanningError, PlanningErrorCode
+from recon_core.geometry.camera import CameraModel
 from recon_core.msgconv import camera_to_dict, fill_camera, fill_viewpoints, float32_field, mesh_from_msg
 from recon_core.planning import PlanningContext, PlanRequest, Progress, plan_acquisition
 from recon_core.planning.constraints import FlightConstraints, polygon_from_flat

@@ -9,7 +9,7 @@ import trimesh
 from shapely import contains_xy
 from shapely.geometry import Polygon
 
-from recon_core.visibility import RayCaster
+from recon_core.geometry.visibility import RayCaster
 
 
 @dataclass

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from recon_core.camera import CameraModel, ViewSet
-from recon_core.frames import gimbal_to_optical
+from recon_core.geometry.camera import CameraModel, ViewSet
+from recon_core.geometry.frames import gimbal_to_optical
 
 
 @dataclass

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from recon_core.camera import ViewSet
+from recon_core.geometry.camera import ViewSet
 from recon_core.planning.oblique import plan_oblique_grid
 from recon_core.planning.pipeline import PlanningContext, PlanRequest, Progress, register_planner
 

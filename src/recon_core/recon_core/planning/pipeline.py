@@ -9,12 +9,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-from recon_core.camera import CameraModel, ViewSet
 from recon_core.errors import PlanningError, PlanningErrorCode
+from recon_core.geometry.camera import CameraModel, ViewSet
+from recon_core.geometry.sampling import SamplePoints
 from recon_core.planning.constraints import FlightConstraints, SafetyChecker, SafetyReport
 from recon_core.planning.oblique import ObliqueGridConfig
 from recon_core.planning.tour import TourConfig, order_viewpoints, tour_length
-from recon_core.sampling import SamplePoints
 
 
 @dataclass

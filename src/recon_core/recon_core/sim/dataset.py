@@ -35,10 +35,12 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
-from recon_core.camera import CameraModel, ViewSet
-from recon_core.heuristics import smith_reconstructability
+from recon_core.geometry.camera import CameraModel, ViewSet
+from recon_core.geometry.sampling import SamplePoints, sample_surface
+from recon_core.geometry.views_io import load_views, save_views
+from recon_core.geometry.visibility import RayCaster, VisibilityConfig, compute_visibility
 from recon_core.metrics import quality_from_distances
-from recon_core.sampling import SamplePoints, sample_surface
+from recon_core.prediction.heuristics import smith_reconstructability
 from recon_core.sim.labels import accuracy_target, completeness_target, evaluate, sky_exposed
 from recon_core.sim.proxies import make_proxy, proxy_from_points
 from recon_core.sim.reconstruct import Reconstruction, ReconstructionConfig, inside_extent, reconstruct
@@ -51,8 +53,6 @@ from recon_core.sim.render import (
 )
 from recon_core.sim.scenes import SimScene, generate_scene, scene_from_cityjson
 from recon_core.sim.trajectories import TrajectorySpec, make_trajectory
-from recon_core.views_io import load_views, save_views
-from recon_core.visibility import RayCaster, VisibilityConfig, compute_visibility
 
 log = logging.getLogger("recon.sim")
 FORMAT_VERSION = 1

@@ -27,8 +27,8 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from recon_core.camera import CameraModel, ViewSet
-from recon_core.frames import pose_to_colmap
+from recon_core.geometry.camera import CameraModel, ViewSet
+from recon_core.geometry.frames import pose_to_colmap
 
 
 @dataclass

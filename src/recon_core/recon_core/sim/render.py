@@ -14,10 +14,10 @@ import cv2
 import numpy as np
 import trimesh
 
-from recon_core.camera import CameraModel, ViewSet
+from recon_core.geometry.camera import CameraModel, ViewSet
+from recon_core.geometry.visibility import RayCaster
 from recon_core.sim.scenes import GROUND, SimScene
 from recon_core.sim.textures import albedo
-from recon_core.visibility import RayCaster
 
 SKY = -1
 BEYOND_SCENE = -2

@@ -22,7 +22,7 @@ from shapely import affinity
 from shapely.geometry import Point, Polygon, box
 from shapely.geometry.polygon import orient
 
-from recon_core.meshes import load_scene, read_cityjson
+from recon_core.geometry.meshes import load_scene, read_cityjson
 
 GROUND = 0
 FACADE = 1

@@ -11,12 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from recon_core.camera import CameraModel, ViewSet
-from recon_core.frames import gimbal_to_optical, look_at
+from recon_core.geometry.camera import CameraModel, ViewSet
+from recon_core.geometry.frames import gimbal_to_optical, look_at
+from recon_core.geometry.views_io import load_views
 from recon_core.planning.constraints import FlightConstraints, SafetyChecker
 from recon_core.planning.oblique import ObliqueGridConfig, plan_oblique_grid
 from recon_core.sim.scenes import SimScene
-from recon_core.views_io import load_views
 
 
 @dataclass

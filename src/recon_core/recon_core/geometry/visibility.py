@@ -13,7 +13,7 @@ import trimesh
 from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 
-from recon_core.camera import ViewSet
+from recon_core.geometry.camera import ViewSet
 
 
 @dataclass

@@ -15,11 +15,11 @@ from typing import Protocol
 import numpy as np
 import trimesh
 
-from recon_core.camera import CameraModel, ViewSet
 from recon_core.errors import PredictionError, PredictionErrorCode
-from recon_core.heuristics import SmithConfig, smith_reconstructability, visible_view_count
-from recon_core.sampling import SamplePoints
-from recon_core.visibility import RayCaster, Visibility, VisibilityConfig, compute_visibility
+from recon_core.geometry.camera import CameraModel, ViewSet
+from recon_core.geometry.sampling import SamplePoints
+from recon_core.geometry.visibility import RayCaster, Visibility, VisibilityConfig, compute_visibility
+from recon_core.prediction.heuristics import SmithConfig, smith_reconstructability, visible_view_count
 
 
 class Predictor(Protocol):

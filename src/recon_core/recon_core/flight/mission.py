@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from recon_core.camera import ViewSet
-from recon_core.frames import enu_to_geodetic, optical_to_gimbal
+from recon_core.geometry.camera import ViewSet
+from recon_core.geometry.frames import enu_to_geodetic, optical_to_gimbal
 from recon_core.planning.constraints import FlightConstraints, SafetyChecker
 
 MAV_CMD_NAV_WAYPOINT = 16

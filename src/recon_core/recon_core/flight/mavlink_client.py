@@ -1,7 +1,7 @@
 """The ground side of the mission bridge: upload, start and watch a mission over MAVLink.
 
 Built on MAVSDK (a second, GROUND_STATION instance; the vehicle is PX4/ArduPilot SITL, a real
-autopilot or :mod:`recon_core.vehicle_sim`). MAVSDK's blocking calls wait as long as MAVSDK
+autopilot or :mod:`recon_core.flight.vehicle_sim`). MAVSDK's blocking calls wait as long as MAVSDK
 likes, so every call here goes through the asynchronous variant and waits with a timeout of its
 own: a vehicle that disappears gives an exception, never a hang.
 
@@ -24,7 +24,7 @@ from mavsdk.plugins.mission_raw.mission_raw import MissionItem as MavsdkRawItem
 from mavsdk.plugins.mission_raw.mission_raw import MissionRaw, MissionRawResult
 from mavsdk.plugins.telemetry.telemetry import Telemetry
 
-from recon_core.mission import RawMissionItem
+from recon_core.flight.mission import RawMissionItem
 
 UPLOAD_SECONDS_PER_ITEM = 0.05
 """Time allowed per item on top of the system timeout (loopback takes ~1 ms per item)."""

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import trimesh
 
-from recon_core.meshes import load_scene
-from recon_core.sampling import SamplePoints, sample_surface
+from recon_core.geometry.meshes import load_scene
+from recon_core.geometry.sampling import SamplePoints, sample_surface
 
 LEVELS = {"box": 0, "coarse": 1, "inter": 2, "fine": 3}
 """Proxy levels of the paper, with the ProxyMesh.LEVEL_* values."""

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from recon_core.camera import ViewSet
+from recon_core.geometry.camera import ViewSet
 
 FEATURE_NAMES = ("azimuth", "elevation", "distance", "normal_angle", "axis_angle")
 NUM_FEATURES = len(FEATURE_NAMES)

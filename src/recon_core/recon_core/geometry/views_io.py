@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recon_core.camera import CameraModel, ViewSet
+from recon_core.geometry.camera import CameraModel, ViewSet
 
 
 def views_from_dict(data: dict) -> ViewSet:

@@ -18,7 +18,7 @@ import shapely.geometry
 import trimesh
 from pyproj import CRS, Transformer
 
-from recon_core.frames import geodetic_to_enu
+from recon_core.geometry.frames import geodetic_to_enu
 
 MESH_SUFFIXES = {".obj", ".ply", ".stl", ".glb", ".gltf", ".off"}
 # Building floors touch the terrain and face down: no camera sees them, so they are left out.

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from recon_core.visibility import Visibility
+from recon_core.geometry.visibility import Visibility
 
 
 @dataclass

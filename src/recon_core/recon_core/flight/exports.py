@@ -10,10 +10,10 @@ from xml.sax.saxutils import escape
 import numpy as np
 import trimesh
 
-from recon_core.camera import ViewSet
-from recon_core.frames import enu_to_geodetic, optical_to_gimbal, pose_to_colmap
-from recon_core.mission import RawMissionItem, viewpoints_to_waypoints, waypoints_to_raw_items
-from recon_core.views_io import save_views
+from recon_core.flight.mission import RawMissionItem, viewpoints_to_waypoints, waypoints_to_raw_items
+from recon_core.geometry.camera import ViewSet
+from recon_core.geometry.frames import enu_to_geodetic, optical_to_gimbal, pose_to_colmap
+from recon_core.geometry.views_io import save_views
 
 QGC_FIRMWARE = {"px4": 12, "ardupilot": 3, "generic": 0}
 GLOBAL_FRAMES = {0, 3, 5, 6, 10, 11}

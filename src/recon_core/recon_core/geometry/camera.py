@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from recon_core.frames import matrix_to_quat_xyzw, quat_xyzw_to_matrix
+from recon_core.geometry.frames import matrix_to_quat_xyzw, quat_xyzw_to_matrix
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,50 @@
+"""The core's import direction (README, repository layout): geometry at the bottom, the CLI on
+top, and no rclpy anywhere, so every layer can be tested and reused without ROS."""
+
+import ast
+from pathlib import Path
+
+import recon_core
+
+PACKAGE = Path(recon_core.__file__).parent
+
+# Each layer may import itself, the shared leaves and the layers listed for it.
+LEAVES = {"errors", "metrics", "data"}
+ALLOWED = {
+    "geometry": set(),
+    "prediction": {"geometry"},
+    "planning": {"geometry", "prediction"},
+    "flight": {"geometry", "prediction", "planning"},
+    "sim": {"geometry", "prediction", "planning", "flight"},
+}
+
+
+def imported_modules(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text(), filename=str(path))
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module)
+    return names
+
+
+def test_no_module_of_the_core_imports_rclpy():
+    offenders = [str(path.relative_to(PACKAGE)) for path in PACKAGE.rglob("*.py")
+                 if any(name.split(".")[0] == "rclpy" for name in imported_modules(path))]
+    assert offenders == []
+
+
+def test_layers_import_only_downwards():
+    violations = []
+    for layer, allowed in ALLOWED.items():
+        for path in (PACKAGE / layer).rglob("*.py"):
+            for name in imported_modules(path):
+                parts = name.split(".")
+                if parts[0] != "recon_core" or len(parts) < 2:
+                    continue
+                target = parts[1]
+                if target not in allowed | LEAVES | {layer}:
+                    violations.append(f"{path.relative_to(PACKAGE)} imports {name}")
+    assert violations == []
