@@ -15,7 +15,7 @@ DEFAULTS = SmithConfig()
 
 
 def smith_pair(alpha, d1, d2, cos1, cos2, c=DEFAULTS):
-    """The formula of DESIGN.md written out for one pair with the math module."""
+    """Smith et al. 2018 written out for one pair with the math module (independent of heuristics.py)."""
     w1 = 1 / (1 + math.exp(-c.k1 * (alpha - c.alpha1)))
     w2 = 1 - min(max(d1, d2) / c.dmax, 1)
     w3 = 1 - 1 / (1 + math.exp(-c.k3 * (alpha - c.alpha3)))

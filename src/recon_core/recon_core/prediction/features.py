@@ -1,4 +1,4 @@
-"""The 5-D point-view features the learned predictor consumes (DESIGN.md, paper section 4.1).
+"""The 5-D point-view features the learned predictor consumes (paper, section 4.1).
 
 For point x with unit normal n and a view at v with optical axis a, u = (v - x) / |v - x|:
 

@@ -1,7 +1,7 @@
 """Ground truth: how well a reconstruction matches the true scene, per proxy sample point.
 
 Accuracy of a reconstructed point is its distance to the true surface; completeness of a true
-surface sample is its distance to the nearest reconstructed point (DESIGN.md, paper 4.3).
+surface sample is its distance to the nearest reconstructed point (README, simulation lab; paper 4.3).
 Two per-point targets on the proxy samples follow the paper's two training phases:
 
 * ``accuracy_target`` (phase 1): R_j = |Q_j| / sum over q in Q_j of acc_q, with Q_j the

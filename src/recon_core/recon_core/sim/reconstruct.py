@@ -9,7 +9,7 @@ fused into one cloud in ``map``. Given the GNSS accuracy (``position_prior_sigma
 adjustment also weighs the recorded centres, as survey software does.
 
 COLMAP (pycolmap) does features, matching, triangulation and bundle adjustment; its dense
-stereo needs CUDA, hence OpenCV for the dense part (PLATFORM.md).
+stereo needs CUDA (pycolmap's CPU build refuses it), hence OpenCV for the dense part.
 """
 
 from __future__ import annotations
@@ -291,7 +291,7 @@ def select_pairs(views: ViewSet, config: ReconstructionConfig | None = None) -> 
 def detect_sky(image: np.ndarray, config: ReconstructionConfig | None = None) -> np.ndarray:
     """Sky pixels (True): bright, textureless regions that reach the top edge of the image.
 
-    SGBM invents disparities on the sky that explode the error tails (PLATFORM.md). Requiring
+    SGBM invents disparities on the textureless sky, which explode the error tails. Requiring
     contact with the top edge (a roll-free gimbal keeps the sky up) spares bright, smooth
     ground far away, which looks the same locally.
     """

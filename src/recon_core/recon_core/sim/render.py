@@ -2,7 +2,7 @@
 
 Images are rendered at the *true* camera poses; the poses a reconstruction is given are the
 *recorded* ones, perturbed like a GNSS/INS log. Images get exposure changes, blur and sensor
-noise. Without these, photogrammetry on synthetic images is unrealistically exact (PLATFORM.md).
+noise. Without these, photogrammetry on synthetic images is unrealistically exact (README, simulation lab).
 """
 
 from __future__ import annotations
