@@ -59,3 +59,14 @@
     max_items: 6000
     export_dir: out/graph/mission
     firmware: px4
+
+# A SIMULATION FAKE of the drone's camera driver (src/sim_camera_node): renders the simulated
+# vehicle's photos (`recon vehicle-sim --capture-log FILE`) in the scene model and publishes
+# them on /inflight/camera/*. Add sim_camera to the nodes above, and uncomment, to use it.
+#/sim_camera:
+#  ros__parameters:
+#    capture_log: out/graph/capture_log.jsonl
+#    scene_path: src/recon_core/recon_core/data/DenHaag_01.city.json.zip
+#    crop_size: 80.0
+#    poll_period_s: 0.2
+#    topic_prefix: /inflight/camera

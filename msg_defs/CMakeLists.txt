@@ -17,6 +17,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/PredictReconstructability.srv"
   "action/PlanAcquisition.action"
   "action/ExecuteMission.action"
+  "action/ReplanMission.action"
   DEPENDENCIES builtin_interfaces std_msgs geometry_msgs nav_msgs
 )
 

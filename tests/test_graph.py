@@ -92,7 +92,8 @@ def graph(ros_context, tmp_path_factory):
     section["mission_bridge"].update(
         mavlink_endpoint=f"udpin://127.0.0.1:{port}", autostart=False,
         connect_timeout_s=CONNECT_TIMEOUT_S, link_retries=1, retry_backoff_s=0.5,
-        export_dir=str(out / "mission"), speed=10.0, mission_timeout_s=240.0, home=home.tolist())
+        export_dir=str(out / "mission"), speed=10.0, mission_timeout_s=240.0, home=home.tolist(),
+        replan_time_limit_s=3.0)
     params_file = out / "graph.yaml"
     params_file.write_text(yaml.safe_dump(params, sort_keys=False))
 
@@ -642,3 +643,80 @@ def test_planning_cancel_takes_effect_within_one_second(graph):
     assert answer.result.error_code == PlanAcquisition.Result.CANCELED
     assert latency < 1.0, f"cancel took {latency:.2f} s"
     assert math.isfinite(answer.result.planning_time_s)
+
+
+# --- in-flight re-planning ------------------------------------------------------------------
+
+REPLAN_PARAMETERS = "{max_iterations: 2, points_per_iteration: 20, adjust_evaluations: 4, time_limit_s: 10}"
+
+
+def _photo_positions(photos, origin) -> np.ndarray:
+    return geodetic_to_enu(np.array([[p["latitude_deg"], p["longitude_deg"], p["absolute_altitude_m"]]
+                                     for p in photos]), origin).reshape(-1, 3)
+
+
+def _iterative_plan(graph, max_images: int):
+    """An iterative plan on the graph: the mission view_planner re-plans from then on."""
+    accepted, plan, _, _ = send_goal(graph, "plan", plan_goal(
+        graph, planner="iterative", max_images=max_images, parameters_yaml=REPLAN_PARAMETERS))
+    assert accepted and plan.error_code == 0, plan.message + _logs(graph["out"], "")
+    return viewpoints_from_msg(plan.viewpoints)
+
+
+def test_replanning_in_flight_replaces_the_rest_and_the_vehicle_flies_it(graph):
+    """Every 4 photos the vehicle holds, view_planner re-plans the rest and the bridge uploads
+    it. The mission flown is the plan's first 4 views and then a poor rest (the same
+    positions, each camera turned to look level away from the block): the re-plan must replace
+    it, and the vehicle must photograph the new rest, not the old."""
+    from recon_core.geometry.frames import gimbal_to_optical
+
+    ensure_active(graph)
+    vehicle = graph["fleet"].start(speedup=IN_FLIGHT_SPEEDUP)
+    views = _iterative_plan(graph, max_images=14)
+    assert len(views) >= 10
+    centre = graph["scene"].mesh.bounds.mean(axis=0)
+    away = np.degrees(np.arctan2(*(views.positions[4:, :2] - centre[:2]).T))  # heading from North
+    poor = ViewSet(views.positions, np.concatenate([views.rotations[:4],
+                                                    gimbal_to_optical(away, np.zeros(len(away)))]),
+                   views.camera)
+    from recon_interfaces.action import ExecuteMission
+
+    goal = ExecuteMission.Goal(viewpoints=_views_msg(poor), start=True, replan_every=4)
+    accepted, result, feedback, _ = send_goal(graph, "execute", goal, timeout_s=240.0)
+    assert accepted and result.error_code == 0, result.message + _logs(graph["out"], "")
+    assert result.replans >= 1, str([f.last_replan for f in feedback]) + _logs(graph["out"], "")
+    assert any("re-planned" in f.last_replan for f in feedback)
+    assert result.replan_hold_s > 0
+    flown = viewpoints_from_msg(result.flown_viewpoints)
+    photos = vehicle.photo_log
+    assert result.photos_taken == len(flown) == len(photos) <= 14
+    taken = _photo_positions(photos, graph["scene"].origin)
+    # Every photo where the flown list says, the first four where the plan put them ...
+    assert np.linalg.norm(taken - flown.positions, axis=1).max() < PHOTO_TOLERANCE_M
+    np.testing.assert_allclose(flown.positions[:4], views.positions[:4], atol=1e-3)
+    # ... and the rest no longer the poor one: other poses, facing the block.
+    heading, pitch = optical_to_gimbal(flown.rotations[4:])
+    assert np.mean(np.atleast_1d(pitch) < -10.0) > 0.5, pitch
+    for photo, want in zip(photos, np.atleast_1d(optical_to_gimbal(flown.rotations)[1])):
+        assert photo["gimbal_pitch_deg"] == pytest.approx(want, abs=0.01)
+
+
+def test_a_failed_replan_leaves_the_old_mission_running(graph, planned):
+    """The last plan had a 5-image budget and 5 photos are taken when the re-plan comes:
+    view_planner answers NO_FEASIBLE_PLAN, and the vehicle flies the old mission on, every
+    photo where it was planned."""
+    from recon_interfaces.action import ExecuteMission
+
+    ensure_active(graph)
+    vehicle = graph["fleet"].start(speedup=IN_FLIGHT_SPEEDUP)
+    _iterative_plan(graph, max_images=5)
+    views = viewpoints_from_msg(planned[0].viewpoints).subset(np.arange(0, 45, 5))  # 9 stations
+    goal = ExecuteMission.Goal(viewpoints=_views_msg(views), start=True, replan_every=5)
+    accepted, result, feedback, _ = send_goal(graph, "execute", goal, timeout_s=240.0)
+    assert accepted and result.error_code == 0, result.message + _logs(graph["out"], "")
+    assert (result.replans, result.replans_kept_old) == (0, 1)
+    notes = [f.last_replan for f in feedback if f.last_replan]
+    assert notes and "whole budget" in notes[-1] and "old mission goes on" in notes[-1], notes
+    taken = _photo_positions(vehicle.photo_log, graph["scene"].origin)
+    assert len(taken) == result.photos_taken == 9
+    assert np.linalg.norm(taken - views.positions, axis=1).max() < PHOTO_TOLERANCE_M

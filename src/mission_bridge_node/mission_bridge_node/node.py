@@ -4,10 +4,14 @@ configure: connect to the vehicle at the ``mavlink_endpoint`` parameter (retries
 backoff); activate: publish telemetry and accept ~/execute goals; deactivate: stop both;
 cleanup: release the link. A goal's viewpoints are validated (altitude band, geofence,
 distance to the latched /proxy/mesh, item and leg limits) before anything is uploaded, and the
-mission starts only when the goal says ``start``. With the mission, the vehicle gets the
-geofence as a MAVLink fence and the altitude band's top as its fence ceiling (PX4
-GF_MAX_VER_DIST, ArduPilot FENCE_ALT_MAX), both read back; turning the fence on (ArduPilot's
-FENCE_ENABLE, PX4's GF_ACTION) stays part of the vehicle's own configuration.
+mission starts only when the goal says ``start``. With ``replan_every`` N, every N photos the
+vehicle holds, the ``replan_action`` server (view_planner's ReplanMission) plans the rest, and
+the rest is uploaded as a continuation (no take-off), validated like any mission from where
+the vehicle holds; whatever fails on the way leaves the old mission running. With the
+mission, the vehicle gets the geofence as a MAVLink fence and the altitude band's top as its
+fence ceiling (PX4 GF_MAX_VER_DIST, ArduPilot FENCE_ALT_MAX), both read back; turning the
+fence on (ArduPilot's FENCE_ENABLE, PX4's GF_ACTION) stays part of the vehicle's own
+configuration.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from __future__ import annotations
 import threading
 import time
 import traceback
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +31,7 @@ from rcl_interfaces.msg import (
     ParameterDescriptor,
     SetParametersResult,
 )
-from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.action import ActionClient, ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
@@ -49,11 +54,12 @@ from recon_core.flight.mission import (
     viewpoints_to_waypoints,
     waypoints_to_raw_items,
 )
+from recon_core.geometry.camera import ViewSet
 from recon_core.geometry.frames import attitude_ned_to_enu, enu_to_geodetic, geodetic_to_enu
 from recon_core.geometry.geoid import GRID_NAME, Geoid, GeoidUnavailable
-from recon_core.msgconv import mesh_from_msg, viewpoints_from_msg
+from recon_core.msgconv import fill_viewpoints, mesh_from_msg, viewpoints_from_msg
 from recon_core.planning.constraints import SafetyChecker
-from recon_interfaces.action import ExecuteMission
+from recon_interfaces.action import ExecuteMission, ReplanMission
 from recon_interfaces.msg import ProxyMesh
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -62,6 +68,34 @@ Result = ExecuteMission.Result
 LANDED_GRACE_S = 2.0
 """How long a vehicle seen disarmed keeps its chance to report the mission's last item done
 (the report and the disarm travel separately) before the goal ends as landed early."""
+MIN_PHOTOS_TO_REPLAN = 2
+"""A re-plan happens only while at least this many photos of the mission are left."""
+
+
+def _joined(parts: list[ViewSet], camera) -> ViewSet:
+    parts = [part for part in parts if len(part)]
+    if not parts:
+        return ViewSet(np.zeros((0, 3)), np.zeros((0, 3, 3)), camera)
+    return ViewSet(np.concatenate([part.positions for part in parts]),
+                   np.concatenate([part.rotations for part in parts]), camera)
+
+
+@dataclass
+class _Segment:
+    """One uploaded mission of a flight: the first, or a re-planned rest (a continuation)."""
+
+    views: ViewSet
+    items: list
+    takeoff: bool
+    photos_before: int
+    """Photos of this flight taken before this segment."""
+
+
+@dataclass
+class _ReplanStats:
+    replans: int = 0
+    kept_old: int = 0
+    hold_s: float = 0.0
 
 
 class MissionBridgeNode(LifecycleNode):
@@ -123,6 +157,12 @@ class MissionBridgeNode(LifecycleNode):
         except GeoidUnavailable as error:
             raise SystemExit(f"mission_bridge: {error}") from error
         self.autostart = p("autostart", False, "configure and activate on start-up").value
+        replan_action = p("replan_action", "/view_planner/replan", "ReplanMission server asked "
+                          "for the rest of a mission in flight (goal.replan_every)").value
+        self.replan_time_limit_s = p("replan_time_limit_s", 20.0, "search time a re-plan is "
+                                     "given (s; the vehicle holds meanwhile)", low=0.5, high=600.0).value
+        self.replan_timeout_s = p("replan_timeout_s", 120.0, "a re-plan not answered by then is "
+                                  "abandoned and the old mission resumed (s)", low=1.0, high=3600.0).value
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self.group = ReentrantCallbackGroup()
@@ -141,6 +181,7 @@ class MissionBridgeNode(LifecycleNode):
                                    goal_callback=self._on_goal,
                                    cancel_callback=lambda _: CancelResponse.ACCEPT,
                                    callback_group=self.group)
+        self.replanner = ActionClient(self, ReplanMission, replan_action, callback_group=self.group)
         if self.autostart:
             self.create_timer(0.1, self._autostart_once, callback_group=self.group)
         self.get_logger().info(f"unconfigured; MAVLink endpoint {self.endpoint}")
@@ -320,10 +361,11 @@ class MissionBridgeNode(LifecycleNode):
         finally:
             self.busy = False
 
-    def _fail(self, goal_handle, code: int, message: str, photos_taken: int = 0):
+    def _fail(self, goal_handle, code: int, message: str, photos_taken: int = 0, **fields):
+        """Abort the goal; ``fields``: more of the Result (a flight's re-plans, views flown)."""
         self.get_logger().error(message)
         goal_handle.abort()
-        return Result(error_code=code, message=message, photos_taken=photos_taken)
+        return Result(error_code=code, message=message, photos_taken=photos_taken, **fields)
 
     def _run_mission(self, goal_handle):
         started = time.monotonic()
@@ -387,7 +429,9 @@ class MissionBridgeNode(LifecycleNode):
             client.start()
         except MavlinkClientError as error:
             return self._fail(goal_handle, Result.START_FAILED, f"start failed: {error}")
-        return self._monitor(goal_handle, client, len(views), started, items, first, planned)
+        earlier = viewpoints_from_msg(goal_handle.request.viewpoints).subset(np.arange(first))
+        return self._monitor(goal_handle, client, _Segment(views, items, True, 0), started, first,
+                             planned, limits, earlier)
 
     def _differences(self, items, held) -> list[str]:
         """How the vehicle's mission differs from ours; ArduPilot rewrites item 0 with the
@@ -417,29 +461,57 @@ class MissionBridgeNode(LifecycleNode):
             return f"the vehicle's mission was replaced ({len(held)} other items)"
         return "the mission was restarted from an earlier item by another ground station"
 
-    def _monitor(self, goal_handle, client: MissionClient, num_views: int, started: float,
-                 items, first: int = 0, planned: int | None = None):
-        """Follow the flight of ``items``; feedback counts photos in the goal's whole list
-        (``planned`` viewpoints, of which this flight starts at ``first``)."""
-        feedback = ExecuteMission.Feedback(total_items=planned or num_views)
+    def _vehicle_position(self, client: MissionClient) -> np.ndarray | None:
+        """The vehicle's position in map metres, or None before a fix or an origin."""
+        fix = client.position()
+        if fix is None or self.origin is None:
+            return None
+        return geodetic_to_enu(np.array([fix[0], fix[1], fix[3]]), self.origin).reshape(3)
+
+    def _monitor(self, goal_handle, client: MissionClient, segment: _Segment, started: float,
+                 first: int, planned: int, limits, earlier: ViewSet):
+        """Follow the flight; feedback counts photos in the goal's whole list (``planned``
+        viewpoints, of which this flight starts at ``first``; ``earlier`` are those before
+        it, taken by an earlier sortie). Every ``replan_every`` photos the rest is re-planned
+        (:meth:`_replan`), which starts a new segment."""
+        feedback = ExecuteMission.Feedback(total_items=planned)
+        replan_every = int(goal_handle.request.replan_every)
+        next_replan = replan_every
+        stats = _ReplanStats()
+        flown_segments: list[ViewSet] = []
+        """The views flown in the segments before the current one."""
         lost_since = None
         deadline = time.monotonic() + self.mission_timeout_s
         photos_taken = 0
+        in_segment = 0
         last_item = 0
         verified = False
         was_armed = False
         landed_at = None
+
+        def flown(done: int) -> ViewSet:
+            return _joined(flown_segments + [segment.views.subset(np.arange(done))], segment.views.camera)
+
+        def fail(code: int, message: str):
+            result = self._fail(goal_handle, code, message, photos_taken, replans=stats.replans,
+                                replans_kept_old=stats.kept_old, replan_hold_s=stats.hold_s)
+            fill_viewpoints(result.flown_viewpoints, flown(in_segment))
+            return result
+
         while True:
+            num_views = segment.photos_before + len(segment.views)
             if goal_handle.is_cancel_requested:
                 held = client.hold()
                 goal_handle.canceled()
                 state = "vehicle holding position" if held else "the vehicle did not confirm HOLD"
-                return Result(error_code=Result.CANCELED,
-                              message=f"mission canceled by the client; {state}",
-                              photos_taken=photos_taken)
+                result = Result(error_code=Result.CANCELED,
+                                message=f"mission canceled by the client; {state}",
+                                photos_taken=photos_taken, replans=stats.replans,
+                                replans_kept_old=stats.kept_old, replan_hold_s=stats.hold_s)
+                fill_viewpoints(result.flown_viewpoints, flown(in_segment))
+                return result
             if time.monotonic() > deadline:
-                return self._fail(goal_handle, Result.INTERNAL_ERROR,
-                                  f"mission not finished within {self.mission_timeout_s} s", photos_taken)
+                return fail(Result.INTERNAL_ERROR, f"mission not finished within {self.mission_timeout_s} s")
             if not client.is_connected():
                 # The vehicle flies on (its own link-loss failsafe decides otherwise); MAVSDK
                 # takes the system back when its heartbeats return.
@@ -449,9 +521,8 @@ class MissionBridgeNode(LifecycleNode):
                                            f"waiting up to {self.link_loss_timeout_s:g} s")
                 feedback.link_lost_s = float(time.monotonic() - lost_since)
                 if feedback.link_lost_s > self.link_loss_timeout_s:
-                    return self._fail(goal_handle, Result.LINK_LOST,
-                                      f"vehicle link lost for {self.link_loss_timeout_s:g} s during "
-                                      f"the mission after {photos_taken} of {num_views} photos", photos_taken)
+                    return fail(Result.LINK_LOST, f"vehicle link lost for {self.link_loss_timeout_s:g} s "
+                                f"during the mission after {photos_taken} of {num_views} photos")
                 goal_handle.publish_feedback(feedback)
                 time.sleep(0.2)
                 continue
@@ -468,7 +539,7 @@ class MissionBridgeNode(LifecycleNode):
                 # once finished, the mission the vehicle holds must still be ours.
                 verified = True
                 held = self._read_back(client, "once finished")
-                replaced = held is not None and bool(self._differences(items, held))
+                replaced = held is not None and bool(self._differences(segment.items, held))
             armed = client.is_armed()
             was_armed |= armed
             landed_at = (landed_at or time.monotonic()) if was_armed and not armed and not finished else None
@@ -477,23 +548,22 @@ class MissionBridgeNode(LifecycleNode):
                 # (it never reports our mission finished), or a failsafe.
                 if not replaced:
                     held = self._read_back(client, "after landing")
-                    replaced = held is not None and bool(self._differences(items, held))
+                    replaced = held is not None and bool(self._differences(segment.items, held))
                 if not replaced:
-                    return self._fail(goal_handle, Result.LANDED_EARLY,
-                                      f"the vehicle landed and disarmed after {photos_taken} of "
-                                      f"{num_views} photos, before the mission's last item", photos_taken)
+                    return fail(Result.LANDED_EARLY, f"the vehicle landed and disarmed after "
+                                f"{photos_taken} of {num_views} photos, before the mission's last item")
             if replaced:
-                return self._fail(goal_handle, Result.MISSION_REPLACED,
-                                  self._replacement(client, items, held) + f" after {photos_taken} of "
-                                  f"{num_views} photos; the vehicle flies what it now holds", photos_taken)
+                return fail(Result.MISSION_REPLACED, self._replacement(client, segment.items, held)
+                            + f" after {photos_taken} of {num_views} photos; the vehicle flies what "
+                            "it now holds")
             last_item = max(last_item, current)
-            photos_taken = num_views if finished else viewpoints_done(current, num_views, self.firmware)
+            in_segment = len(segment.views) if finished else viewpoints_done(
+                current, len(segment.views), self.firmware, segment.takeoff)
+            photos_taken = segment.photos_before + in_segment
             feedback.current_item = first + photos_taken
-            fix = client.position()
-            if fix is not None and self.origin is not None:
-                x, y, z = geodetic_to_enu(np.array([fix[0], fix[1], fix[3]]), self.origin)
-                feedback.position.x, feedback.position.y, feedback.position.z = (
-                    float(x), float(y), float(z))
+            position = self._vehicle_position(client)
+            if position is not None:
+                feedback.position.x, feedback.position.y, feedback.position.z = (float(v) for v in position)
             goal_handle.publish_feedback(feedback)
             # The last item is a return to launch: the mission is over once the vehicle has
             # landed and disarmed.
@@ -501,9 +571,121 @@ class MissionBridgeNode(LifecycleNode):
                 goal_handle.succeed()
                 elapsed = time.monotonic() - started
                 self.get_logger().info(f"mission finished: {num_views} photos in {elapsed:.0f} s")
-                return Result(error_code=Result.OK, message="mission finished; vehicle landed",
-                              photos_taken=num_views, flight_time_s=elapsed)
+                result = Result(error_code=Result.OK, message="mission finished; vehicle landed",
+                                photos_taken=num_views, flight_time_s=elapsed, replans=stats.replans,
+                                replans_kept_old=stats.kept_old, replan_hold_s=stats.hold_s)
+                fill_viewpoints(result.flown_viewpoints, flown(len(segment.views)))
+                return result
+            if (replan_every and not finished and armed and photos_taken >= next_replan
+                    and len(segment.views) - in_segment >= MIN_PHOTOS_TO_REPLAN):
+                next_replan = photos_taken + replan_every
+                outcome = self._replan(goal_handle, client, segment, _joined(
+                    [earlier, *flown_segments], segment.views.camera), limits, feedback, stats)
+                if isinstance(outcome, Result):
+                    return fail(outcome.error_code, outcome.message)
+                if outcome is not None:
+                    done = outcome.photos_before - segment.photos_before
+                    flown_segments.append(segment.views.subset(np.arange(done)))
+                    segment, last_item, verified, in_segment = outcome, 0, False, 0
+                    feedback.total_items = first + segment.photos_before + len(segment.views)
+                continue
             time.sleep(0.2)
+
+    def _replan(self, goal_handle, client: MissionClient, segment: _Segment, flown_before: ViewSet,
+                limits, feedback, stats: _ReplanStats) -> _Segment | Result | None:
+        """Hold, have the rest of ``segment`` re-planned, validate and upload it, and resume.
+        Returns the new segment; None when the old mission goes on (the re-plan failed, was
+        refused, or the vehicle did not hold); a Result (its code and message) when the vehicle
+        could not be made to fly again and holds."""
+        held_at = time.monotonic()
+        if not client.hold():
+            note = "the vehicle did not confirm HOLD: no re-plan, the mission goes on"
+            stats.kept_old += 1
+            self._report_replan(goal_handle, feedback, stats, note)
+            return None
+        current, _ = client.progress()  # the photos taken by the time it holds
+        done = viewpoints_done(current, len(segment.views), self.firmware, segment.takeoff)
+        rest = segment.views.subset(np.arange(done, len(segment.views)))
+        flown = _joined([flown_before, segment.views.subset(np.arange(done))], segment.views.camera)
+        position = self._vehicle_position(client)
+        new_rest, note = (None, "no vehicle position") if position is None else \
+            self._ask_replanner(goal_handle, flown, rest, position)
+        if goal_handle.is_cancel_requested:
+            return None  # the monitor answers the cancel; the vehicle holds
+        new_segment = None
+        if new_rest is not None:
+            problems = validate_mission(new_rest, limits, self.safety, home=self.home,
+                                        firmware=self.firmware, start=position)
+            if problems:
+                note = "the re-plan failed validation: " + " | ".join(problems[:3])
+            else:
+                items = waypoints_to_raw_items(
+                    viewpoints_to_waypoints(new_rest, self.origin, home_altitude=self.home[2],
+                                            speed_m_s=self.speed),
+                    firmware=self.firmware, takeoff=False,
+                    home_lla=tuple(float(v) for v in enu_to_geodetic(self.home, self.origin)))
+                try:
+                    client.upload(items)
+                    new_segment = _Segment(new_rest, items, False, segment.photos_before + done)
+                except MavlinkClientError as error:
+                    held = self._read_back(client, "after a failed re-plan upload")
+                    if held is None or self._differences(segment.items, held):
+                        return Result(error_code=Result.UPLOAD_FAILED, message=(
+                            f"the re-planned rest did not upload ({error}) and the vehicle no "
+                            "longer holds the old mission: it holds position"))
+                    note = f"the re-planned rest did not upload ({error})"
+        try:
+            client.start()  # the new rest from its first item, or the old one where it stopped
+        except MavlinkClientError as error:
+            return Result(error_code=Result.START_FAILED,
+                          message=f"the vehicle holds and did not resume after a re-plan: {error}")
+        hold_s = time.monotonic() - held_at
+        stats.hold_s += hold_s
+        if new_segment is None:
+            stats.kept_old += 1
+            note += "; the old mission goes on"
+        else:
+            stats.replans += 1
+        self._report_replan(goal_handle, feedback, stats, f"{note} (held {hold_s:.1f} s)")
+        return new_segment
+
+    def _report_replan(self, goal_handle, feedback, stats: _ReplanStats, note: str) -> None:
+        self.get_logger().info(f"re-plan {stats.replans + stats.kept_old}: {note}")
+        feedback.replans = stats.replans
+        feedback.last_replan = note
+        goal_handle.publish_feedback(feedback)
+
+    def _ask_replanner(self, goal_handle, flown: ViewSet, rest: ViewSet, position: np.ndarray
+                       ) -> tuple[ViewSet | None, str]:
+        """The re-planned rest from the ReplanMission server and its message, or None and why
+        not."""
+        name = self.replanner._action_name
+        if not self.replanner.wait_for_server(timeout_sec=2.0):
+            return None, f"no re-planner on {name}"
+        goal = ReplanMission.Goal(time_limit_s=float(self.replan_time_limit_s))
+        fill_viewpoints(goal.flown, flown)
+        fill_viewpoints(goal.remaining, rest)
+        goal.start.x, goal.start.y, goal.start.z = (float(v) for v in position)
+        deadline = time.monotonic() + self.replan_timeout_s
+        sent = self.replanner.send_goal_async(goal)
+        while not sent.done() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        handle = sent.result() if sent.done() else None
+        if handle is None or not handle.accepted:
+            return None, f"{name} did not accept the re-plan"
+        answer = handle.get_result_async()
+        while not answer.done():
+            if time.monotonic() > deadline or goal_handle.is_cancel_requested:
+                handle.cancel_goal_async()
+                return None, f"{name} gave no re-plan within {self.replan_timeout_s:g} s"
+            time.sleep(0.05)
+        result = answer.result().result
+        if result.error_code != ReplanMission.Result.OK:
+            return None, f"the re-plan failed ({result.error_code}): {result.message}"
+        try:
+            return viewpoints_from_msg(result.viewpoints), result.message
+        except ValueError as error:
+            return None, f"the re-plan's viewpoints are malformed: {error}"
 
 
 def main(args=None):

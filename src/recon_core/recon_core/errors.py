@@ -36,6 +36,8 @@ class PlanningErrorCode(IntEnum):
     PREDICTOR_FAILED = 4
     NO_FEASIBLE_PLAN = 5
     CANCELED = 6
+    NO_PLAN = 7
+    """ReplanMission only: no plan was made on this server, so there is nothing to re-plan."""
     INTERNAL_ERROR = 255
 
 

@@ -32,7 +32,11 @@ NODE_MODULES = {
     "recon_predictor": "recon_predictor_node.node",
     "view_planner": "view_planner_node.node",
     "mission_bridge": "mission_bridge_node.node",
+    "sim_camera": "sim_camera_node.node",
 }
+DEFAULT_NODES = ["proxy_builder", "recon_predictor", "view_planner", "mission_bridge"]
+"""What a file naming no nodes starts: the graph, without sim_camera (a simulation fake that
+runs only when named)."""
 
 
 @dataclass
@@ -59,7 +63,7 @@ def read_graph_config(params_file: Path, domain_id: int | None = None,
     settings = (section.get("ros__parameters") if isinstance(section, dict) else None) or {}
     if not isinstance(settings, dict):
         raise ValueError(f"{params_file}: /recon_graph ros__parameters must be a mapping")
-    nodes = settings.get("nodes", list(NODE_MODULES))
+    nodes = settings.get("nodes", list(DEFAULT_NODES))
     if isinstance(nodes, str) or not isinstance(nodes, list):
         raise ValueError(f"{params_file}: nodes must be a list of node names, got {nodes!r}")
     unknown = [n for n in nodes if n not in NODE_MODULES]

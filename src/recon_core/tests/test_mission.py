@@ -8,6 +8,8 @@ import pytest
 import trimesh
 
 from recon_core.flight.mission import (
+    MAV_CMD_IMAGE_START_CAPTURE,
+    MAV_CMD_NAV_TAKEOFF,
     MissionLimits,
     MissionWaypoint,
     RawMissionItem,
@@ -415,3 +417,35 @@ def test_goal_limits_narrow_the_bridge_fence_and_never_widen_it():
         goal_limits(bridge, [0.0, 0.0, 10.0, 10.0], False)
     unfenced = MissionLimits(FlightConstraints(20.0, 120.0, 8.0))
     assert goal_limits(unfenced, inner, False).constraints.geofence == narrowed.constraints.geofence
+
+
+def test_a_continuation_has_no_take_off_and_counts_its_photos():
+    """The rest of a mission uploaded in flight: no take-off item, the photos counted from
+    its own preamble, on both firmwares."""
+    views = ViewSet(np.array([[0.0, 0.0, 40.0], [10.0, 0.0, 40.0]]),
+                    np.stack([gimbal_to_optical(0.0, -90.0)] * 2), CameraModel.from_hfov(800, 600, 70.0))
+    waypoints = viewpoints_to_waypoints(views, (52.0, 4.3, 0.0))
+    for firmware in ("px4", "ardupilot"):
+        items = waypoints_to_raw_items(waypoints, firmware=firmware, home_lla=(52.0, 4.3, 0.0),
+                                       takeoff=False)
+        assert MAV_CMD_NAV_TAKEOFF not in [item.command for item in items]
+        assert len(items) == mission_item_count(2, firmware, takeoff=False) \
+            == mission_item_count(2, firmware) - 1
+        first_capture = [item.command for item in items].index(MAV_CMD_IMAGE_START_CAPTURE)
+        assert viewpoints_done(first_capture, 2, firmware, takeoff=False) == 0
+        assert viewpoints_done(first_capture + 1, 2, firmware, takeoff=False) == 1
+
+
+def test_a_continuation_checks_the_leg_from_the_vehicle():
+    """validate_mission with ``start``: the leg from where the vehicle holds to the first
+    viewpoint is checked (here it crosses a tower), the take-off climb is not."""
+    tower = trimesh.creation.box((20.0, 20.0, 60.0)).apply_translation((0.0, 0.0, 30.0))
+    safety = SafetyChecker(tower)
+    views = ViewSet(np.array([[40.0, 0.0, 40.0]]), gimbal_to_optical(0.0, -45.0)[None],
+                    CameraModel.from_hfov(800, 600, 70.0))
+    home = np.array([60.0, 0.0, 0.0])
+    assert validate_mission(views, LIMITS, safety, home=home, start=np.array([60.0, 0.0, 40.0])) == []
+    problems = validate_mission(views, LIMITS, safety, home=home, start=np.array([-40.0, 0.0, 40.0]))
+    assert any("vehicle position -> 0" in problem for problem in problems), problems
+    assert validate_mission(views, LIMITS, safety, home=home,
+                            start=np.array([np.nan, 0.0, 40.0])) != []

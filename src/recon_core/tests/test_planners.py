@@ -301,3 +301,76 @@ def test_an_empty_proxy_is_refused():
         plan_acquisition(PlanningContext(trimesh.Trimesh()), PlanRequest(camera=CAMERA,
                                                                           planner="iterative"))
     assert caught.value.code == PlanningErrorCode.NO_PROXY
+
+
+# --- re-planning in flight ----------------------------------------------------------------
+
+def test_replan_keeps_the_photos_taken_and_improves_the_rest_from_the_vehicle(small):
+    """Half a plan flown: the re-plan returns a new rest that, with the photos taken, the
+    predictor scores higher than the old rest; it never returns a photo taken, stays in the
+    budget they leave, starts its tour at the vehicle and passes the bridge's continuation
+    check."""
+    constraints = FlightConstraints(min_altitude=5.0, max_altitude=80.0, max_images=30)
+    first, _ = plan(small, "iterative", constraints, max_iterations=1)
+    flown = first.views.subset(np.arange(10))
+    # A poor rest: the remaining views pulled away from the buildings, looking level.
+    rest = first.views.subset(np.arange(10, len(first.views)))
+    poor = rest.positions + [60.0, 60.0, 0.0]
+    rest = type(rest)(poor, np.repeat(look_at(poor[0], poor[0] + [1.0, 0, 0])[None], len(poor), 0),
+                      rest.camera)
+    vehicle = flown.positions[-1] + [0.0, 0.0, 2.0]
+    request = PlanRequest(camera=CAMERA, planner="iterative", predictor="smith",
+                          constraints=constraints, parameters=FAST["iterative"],
+                          home=np.array([50.0, -50.0, 1.0]), tour=TourConfig(time_limit_s=0.2),
+                          flown=flown, initial=rest, start=vehicle)
+    result = plan_acquisition(small, request)
+    assert 0 < len(result.views) <= 30 - len(flown)
+    taken = {tuple(np.round(p, 3)) for p in flown.positions}
+    assert not taken & {tuple(np.round(p, 3)) for p in result.views.positions}
+    np.testing.assert_allclose(result.path[0], vehicle)
+    np.testing.assert_allclose(result.path[-1], request.home)
+    before = IncrementalEvaluator(small.samples.positions, small.samples.normals, CAMERA,
+                                  small.caster, make_predictor("smith"))
+    before.add([Pose(p, r) for p, r in zip(flown.positions, flown.rotations)]
+               + [Pose(p, r) for p, r in zip(rest.positions, rest.rotations)])
+    assert result.mean_reconstructability > before.values.mean() + 0.05
+    # The scores count the photos taken: recomputed from scratch with them.
+    after = IncrementalEvaluator(small.samples.positions, small.samples.normals, CAMERA,
+                                 small.caster, make_predictor("smith"))
+    after.add([Pose(p, r) for p, r in zip(flown.positions, flown.rotations)]
+              + [Pose(p, r) for p, r in zip(result.views.positions, result.views.rotations)])
+    np.testing.assert_allclose(result.values, after.from_scratch(), rtol=1e-9)
+    checker = SafetyChecker(small.mesh)
+    assert validate_mission(result.views, MissionLimits(constraints), checker,
+                            home=request.home, start=vehicle) == []
+
+
+def test_replan_refusals(small):
+    constraints = FlightConstraints(min_altitude=5.0, max_altitude=80.0, max_images=12)
+    first, _ = plan(small, "iterative", constraints, max_iterations=1)
+    base = dict(camera=CAMERA, predictor="smith", constraints=constraints, home=np.zeros(3))
+    cases = {
+        "oblique": (dict(planner="oblique", flown=first.views, initial=first.views,
+                         start=np.zeros(3)), PlanningErrorCode.INVALID_REQUEST, "does not re-plan"),
+        "no start": (dict(planner="iterative", flown=first.views, initial=first.views),
+                     PlanningErrorCode.INVALID_REQUEST, "vehicle's position"),
+        "budget spent": (dict(planner="iterative", flown=first.views.subset(np.arange(12) % len(first.views)),
+                              initial=first.views, start=np.array([0.0, 0.0, 30.0])),
+                         PlanningErrorCode.NO_FEASIBLE_PLAN, "whole budget"),
+    }
+    for name, (fields, code, text) in cases.items():
+        with pytest.raises(PlanningError) as caught:
+            plan_acquisition(small, PlanRequest(**base, **fields))
+        assert caught.value.code == code and text in caught.value.message, name
+
+
+def test_open_tour_ends_at_its_end_point():
+    """With ``end``, the order is a path start -> views -> end: on a line of stations, from
+    one end of the line to a point past the other, it runs straight along the line."""
+    positions = np.array([[x, 0.0, 30.0] for x in (40.0, 10.0, 30.0, 20.0, 0.0)])
+    order = order_viewpoints(positions, np.array([-10.0, 0.0, 30.0]), TourConfig(time_limit_s=0.2),
+                             end=np.array([60.0, 0.0, 30.0]))
+    np.testing.assert_array_equal(positions[order][:, 0], [0.0, 10.0, 20.0, 30.0, 40.0])
+    back = order_viewpoints(positions, np.array([60.0, 0.0, 30.0]), TourConfig(time_limit_s=0.2),
+                            end=np.array([-10.0, 0.0, 30.0]))
+    np.testing.assert_array_equal(positions[back][:, 0], [40.0, 30.0, 20.0, 10.0, 0.0])

@@ -117,6 +117,28 @@ def test_mission_is_flown_and_photos_fire_at_the_waypoints(vehicle, client):
     assert relative_altitude == pytest.approx(0.0, abs=0.1)
 
 
+def test_capture_log_streams_each_photo_while_the_vehicle_flies(port, tmp_path):
+    """The capture log is the camera's trigger feed: a line per photo as it fires, readable
+    by another process during the flight, the same entries as photo_log."""
+    capture_log = tmp_path / "captures.jsonl"
+    capture_log.write_text("left over from an earlier run\n")
+    waypoints = waypoints_near_home()
+    with SimulatedVehicle(port, home=HOME, speedup=10.0, capture_log=capture_log) as vehicle, \
+            MissionClient(f"udpin://127.0.0.1:{port}", system_timeout_s=5.0) as client:
+        assert capture_log.read_text() == ""
+        client.connect()
+        client.upload(waypoints_to_raw_items(waypoints))
+        client.start()
+        wait_for(lambda: capture_log.read_text().endswith("\n"), 10.0, "the first photo's line")
+        assert not vehicle.is_finished  # three photos and the return to launch are still to fly
+        wait_until_finished(client)
+        lines = [json.loads(line) for line in capture_log.read_text().splitlines()]
+        photos = vehicle.photo_log
+    assert len(photos) == len(waypoints)
+    assert [line.pop("photo_index") for line in lines] == list(range(len(photos)))
+    assert lines == photos
+
+
 def test_downloaded_mission_and_qgc_import_equal_the_uploaded_items(vehicle, client, tmp_path):
     waypoints = waypoints_near_home(3)
     items = waypoints_to_raw_items(waypoints)

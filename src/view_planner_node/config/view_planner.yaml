@@ -37,3 +37,10 @@
     # one to <work_dir>/preflight); "" = none, and such goals are refused with PREDICTOR_FAILED.
     image_weights: ""
     preflight_dir: ""
+    # In-flight re-planning (~/replan, ReplanMission): the search time a re-plan gets when the
+    # goal gives none (s; the vehicle holds meanwhile), and the in-flight photos that join the
+    # pre-flight images of learned_images: <prefix>/image_raw and <prefix>/pose with the same
+    # stamp ("" = none), at most max_inflight_images held (the oldest go first).
+    replan_time_limit_s: 20.0
+    inflight_topic_prefix: /inflight/camera
+    max_inflight_images: 500

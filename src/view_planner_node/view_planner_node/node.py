@@ -6,10 +6,16 @@ node converts the goal (its generic ``planner``/``predictor``/``parameters_yaml`
 reports feedback per planner iteration, honours cancel, and publishes the result as latched
 ~/path (nav_msgs/Path) and ~/viewpoints (ViewpointArray). The sample points come from
 /proxy/samples, or are drawn from the mesh until they arrive.
+
+~/replan (ReplanMission) re-plans the rest of the last mission planned here, in flight: the
+photos taken count as fixed views, and the in-flight photos received on
+``<inflight_topic_prefix>/image_raw`` and ``/pose`` (paired by stamp) join the pre-flight
+images of the image-aware predictor (README, "In-flight re-planning").
 """
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 import traceback
@@ -24,24 +30,37 @@ from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image
 
 from recon_core.errors import PlanningError, PlanningErrorCode
-from recon_core.geometry.camera import CameraModel
+from recon_core.geometry.camera import CameraModel, ViewSet
 from recon_core.geometry.sampling import SamplePoints as CoreSamples
 from recon_core.geometry.sampling import sample_surface
-from recon_core.msgconv import camera_to_dict, fill_viewpoints, mesh_from_msg, read_flat
+from recon_core.msgconv import (
+    camera_to_dict,
+    fill_viewpoints,
+    mesh_from_msg,
+    pose_from_msg,
+    read_flat,
+    viewpoints_from_msg,
+)
 from recon_core.planning import PlanningContext, PlanRequest, Progress, plan_acquisition
 from recon_core.planning.constraints import FlightConstraints, polygon_from_flat
 from recon_core.planning.oblique import ObliqueGridConfig
 from recon_core.planning.parameters import parse_parameters_text
+from recon_core.planning.pipeline import PLANNERS, score_views
 from recon_core.planning.tour import TourConfig
+from recon_core.prediction.inflight_images import InflightImages
 from recon_core.prediction.predictors import PredictorOptions
-from recon_interfaces.action import PlanAcquisition
+from recon_interfaces.action import PlanAcquisition, ReplanMission
 from recon_interfaces.msg import ProxyMesh, SamplePoints, ViewpointArray
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 Result = PlanAcquisition.Result
+ReplanResult = ReplanMission.Result
+INFLIGHT_QOS = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
 
 
 def _or_default(value, default):
@@ -57,6 +76,8 @@ PARAMETER_DESCRIPTIONS = {
     "hfov_deg": "default camera horizontal FOV (deg)",
     "image_height": "default camera height (px)",
     "image_width": "default camera width (px)",
+    "inflight_topic_prefix": "in-flight photos: <prefix>/image_raw and <prefix>/pose; empty = none",
+    "max_inflight_images": "most in-flight photos held for re-planning (the oldest go first)",
     "max_altitude": "default altitude band top (m)",
     "min_altitude": "default altitude band floor (m)",
     "min_distance_to_proxy": "default clearance from the proxy (m)",
@@ -65,6 +86,7 @@ PARAMETER_DESCRIPTIONS = {
     "planner_parameters": "planner parameters by planner, a YAML mapping",
     "preflight_dir": "pre-flight folder (recorded.json + images/) for learned_images; empty = none",
     "proxy_wait_s": "how long a goal waits for a first proxy, or one being prepared (s)",
+    "replan_time_limit_s": "search time of a re-plan in flight when the goal gives none (s)",
     "sample_seed": "seed of the sample points",
     "sample_spacing": "spacing of the proxy sample points (m)",
     "side_overlap": "default side overlap (0..1)",
@@ -112,6 +134,11 @@ class ViewPlannerNode(Node):
             self.preflight_watcher = PreflightWatcher(preflight_dir)
             self._refresh_preflight()
 
+        self.replan_time_limit_s = p("replan_time_limit_s", 20.0).value
+        self.inflight = InflightImages(max_images=p("max_inflight_images", 500).value)
+        self.last_request: PlanRequest | None = None
+        """The request of the last plan made here: what ~/replan re-plans."""
+
         self.group = ReentrantCallbackGroup()
         self.planning_context: PlanningContext | None = None
         self.planning_lock = threading.Lock()
@@ -129,6 +156,15 @@ class ViewPlannerNode(Node):
                                    goal_callback=self._on_goal,
                                    cancel_callback=lambda _: CancelResponse.ACCEPT,
                                    callback_group=self.group)
+        self.replan_server = ActionServer(self, ReplanMission, "~/replan", self._execute_replan,
+                                          cancel_callback=lambda _: CancelResponse.ACCEPT,
+                                          callback_group=self.group)
+        prefix = p("inflight_topic_prefix", "/inflight/camera").value.rstrip("/")
+        if prefix:
+            self.create_subscription(Image, f"{prefix}/image_raw", self._on_inflight_image,
+                                     INFLIGHT_QOS, callback_group=self.group)
+            self.create_subscription(PoseStamped, f"{prefix}/pose", self._on_inflight_pose,
+                                     INFLIGHT_QOS, callback_group=self.group)
         self.get_logger().info("action ~/plan ready; waiting for /proxy/mesh")
 
     def _refresh_preflight(self) -> None:
@@ -190,6 +226,33 @@ class ViewPlannerNode(Node):
     def _on_goal(self, goal):
         return GoalResponse.ACCEPT
 
+    @staticmethod
+    def _stamp_ns(header) -> int:
+        return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+
+    def _on_inflight_image(self, msg: Image) -> None:
+        self.inflight.add_image(self._stamp_ns(msg.header), msg.data, msg.width, msg.height,
+                                msg.encoding)
+
+    def _on_inflight_pose(self, msg: PoseStamped) -> None:
+        if msg.header.frame_id not in ("map", ""):
+            self.inflight.skipped[f"pose in frame {msg.header.frame_id!r}, not map"] += 1
+            return
+        self.inflight.add_pose(self._stamp_ns(msg.header), *pose_from_msg(msg.pose))
+
+    def _wait_for_context(self, canceled) -> PlanningContext:
+        """The planning context, waiting for a first proxy (or one being prepared) while the
+        goal is not canceled: the graph may have just started, or the builder be at work."""
+        deadline = time.monotonic() + self.proxy_wait_s
+        while (self.planning_context is None or self.proxy_arriving.is_set()) \
+                and time.monotonic() < deadline and not canceled():
+            time.sleep(0.1)
+        with self.planning_lock:
+            context = self.planning_context
+        if context is None:
+            raise PlanningError(PlanningErrorCode.NO_PROXY, "no proxy received on /proxy/mesh")
+        return context
+
     def request_from_goal(self, goal) -> PlanRequest:
         camera = self.default_camera
         if goal.camera.width:
@@ -246,18 +309,10 @@ class ViewPlannerNode(Node):
             return goal_handle.is_cancel_requested
 
         try:
-            # No proxy yet, or one being prepared: wait for it (the graph may have just started,
-            # or the builder is still at work), while the goal is not canceled.
-            deadline = time.monotonic() + self.proxy_wait_s
-            while (self.planning_context is None or self.proxy_arriving.is_set()) \
-                    and time.monotonic() < deadline and not canceled():
-                time.sleep(0.1)
-            with self.planning_lock:
-                context = self.planning_context
-            if context is None:
-                raise PlanningError(PlanningErrorCode.NO_PROXY, "no proxy received on /proxy/mesh")
+            context = self._wait_for_context(canceled)
             request = self.request_from_goal(goal_handle.request)
             plan = plan_acquisition(context, request, Progress(report, canceled))
+            self.last_request = request
         except PlanningError as error:
             result.error_code, result.message = int(error.code), error.message
             result.planning_time_s = time.perf_counter() - started
@@ -290,6 +345,86 @@ class ViewPlannerNode(Node):
         goal_handle.succeed()
         self.get_logger().info(f"plan: {result.message}, mean {request.predictor} "
                                f"{result.mean_reconstructability:.2f}")
+        return result
+
+    def replan_request(self, goal) -> PlanRequest:
+        """The last plan's request with the flight so far: the photos taken, the rest, where
+        the vehicle is, and the re-plan's time limit."""
+        if self.last_request is None:
+            raise PlanningError(PlanningErrorCode.NO_PLAN,
+                                "no plan was made on this view_planner: nothing to re-plan")
+        request = self.last_request
+        try:
+            flown, rest = viewpoints_from_msg(goal.flown), viewpoints_from_msg(goal.remaining)
+        except ValueError as error:
+            raise PlanningError(PlanningErrorCode.INVALID_REQUEST, f"bad viewpoints: {error}") from None
+        if not len(rest):
+            raise PlanningError(PlanningErrorCode.INVALID_REQUEST, "no remaining viewpoints to re-plan")
+        limit = float(goal.time_limit_s) or self.replan_time_limit_s
+        if not (np.isfinite(limit) and limit > 0):
+            raise PlanningError(PlanningErrorCode.INVALID_REQUEST, "time_limit_s must be positive")
+        parameters = dict(request.parameters)
+        entry = PLANNERS.get(request.planner)
+        if entry is not None and "time_limit_s" in {f.name for f in dataclasses.fields(entry.config_type)}:
+            parameters["time_limit_s"] = limit
+        camera = request.camera
+        return dataclasses.replace(
+            request, parameters=parameters,
+            flown=ViewSet(flown.positions, flown.rotations, camera),
+            initial=ViewSet(rest.positions, rest.rotations, camera),
+            start=np.array([goal.start.x, goal.start.y, goal.start.z], dtype=float))
+
+    def _execute_replan(self, goal_handle):
+        started = time.perf_counter()
+        result = ReplanResult()
+        feedback = ReplanMission.Feedback()
+
+        def report(iteration, num_views, mean=0.0, p10=0.0):
+            feedback.iteration, feedback.num_views = int(iteration), int(num_views)
+            feedback.mean_reconstructability, feedback.p10_reconstructability = float(mean), float(p10)
+            goal_handle.publish_feedback(feedback)
+
+        def canceled():
+            return goal_handle.is_cancel_requested
+
+        try:
+            request = self.replan_request(goal_handle.request)
+            context = self._wait_for_context(canceled)
+            preflight, joined = self.inflight.join(context.preflight)
+            if joined:  # a context of its own: the predictors bind the images they are given
+                context = PlanningContext(context.mesh, context.samples, context.safety,
+                                          preflight=preflight, options=context.options)
+            progress = Progress(report, canceled)
+            before = score_views(context, request, request.initial, progress)
+            plan = plan_acquisition(context, request, progress)
+        except PlanningError as error:
+            result.error_code, result.message = int(error.code), error.message
+            result.planning_time_s = time.perf_counter() - started
+            if error.code == PlanningErrorCode.CANCELED:
+                goal_handle.canceled()
+            else:
+                self.get_logger().warn(f"re-planning failed: {error.message}")
+                goal_handle.abort()
+            return result
+        except Exception as error:  # answer the goal whatever went wrong inside
+            self.get_logger().error(f"re-planning crashed: {traceback.format_exc()}")
+            result.error_code, result.message = ReplanResult.INTERNAL_ERROR, f"internal error: {error}"
+            goal_handle.abort()
+            return result
+        fill_viewpoints(result.viewpoints, plan.views)
+        result.viewpoints.header.frame_id = "map"
+        result.viewpoints.header.stamp = self.get_clock().now().to_msg()
+        result.error_code = ReplanResult.OK
+        result.planning_time_s = time.perf_counter() - started
+        result.path_length_m, result.flight_time_s = plan.path_length_m, plan.flight_time_s
+        result.mean_before = float(before.mean()) if before is not None else 0.0
+        result.mean_after = plan.mean_reconstructability
+        result.inflight_images = joined
+        result.message = (f"rest re-planned: {len(request.initial)} -> {len(plan.views)} views after "
+                          f"{len(request.flown)} photos; predicted mean {result.mean_before:.3f} -> "
+                          f"{result.mean_after:.3f} with {joined} in-flight images")
+        goal_handle.succeed()
+        self.get_logger().info(result.message)
         return result
 
     def path_message(self, plan, stamp) -> Path:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import socket
 import threading
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -23,13 +24,15 @@ from mavsdk.plugins.action.action import Action, ActionResult
 from mavsdk.plugins.mission_raw.mission_raw import MissionItem as MavsdkRawItem
 from mavsdk.plugins.mission_raw.mission_raw import MissionRaw, MissionRawResult
 from mavsdk.plugins.param.param import Param
-from mavsdk.plugins.telemetry.telemetry import Telemetry
+from mavsdk.plugins.telemetry.telemetry import FlightMode, Telemetry
 
 from recon_core.flight.exports import mission_items_of_plan
 from recon_core.flight.mission import RawMissionItem, mission_differences
 
 UPLOAD_SECONDS_PER_ITEM = 0.05
 """Time allowed per item on top of the system timeout (loopback takes ~1 ms per item)."""
+HOLD_REPORT_TIMEOUT_S = 2.0
+"""How long a refused HOLD is watched for in the vehicle's heartbeat (sent at 1 Hz)."""
 OFFLINE_DISCOVERY_TIMEOUT_S = 3.0
 """The stand-in autopilot used for offline plan imports heartbeats at 1 Hz."""
 
@@ -249,7 +252,16 @@ class MissionClient:
         if self._mission_raw is None:
             return False
         paused = _call_async(self._mission_raw.pause_mission_async, timeout_s)
-        return paused is not None and paused[0] == MissionRawResult.SUCCESS
+        if paused is not None and paused[0] == MissionRawResult.SUCCESS:
+            return True
+        # Refused, yet a vehicle may hold all the same (MAVSDK's own server plugin refuses
+        # every HOLD request): its heartbeat's mode is what it does.
+        deadline = time.monotonic() + min(timeout_s, HOLD_REPORT_TIMEOUT_S)
+        while time.monotonic() < deadline:
+            if self._telemetry is not None and self._telemetry.flight_mode() == FlightMode.HOLD:
+                return True
+            time.sleep(0.05)
+        return False
 
     def progress(self) -> tuple[int, int]:
         """(items done, items in the mission), as last reported by the vehicle."""

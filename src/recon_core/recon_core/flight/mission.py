@@ -15,6 +15,11 @@ A mission is, in order:
   - MAV_CMD_IMAGE_START_CAPTURE (2000): one image;
 * MAV_CMD_NAV_RETURN_TO_LAUNCH (20: fly home, land, disarm).
 
+A continuation (``takeoff=False``), which replaces the rest of a mission in flight after a
+re-plan, has no take-off item: the vehicle is already in the air, and flies from where it
+holds to the first viewpoint; that leg is checked like every other (``validate_mission``'s
+``start``).
+
 Altitudes stay relative to home (computed from the planned map z) also when the plan counts
 heights above ground: the vehicle's own terrain data (MAV_FRAME_GLOBAL_TERRAIN_ALT) is not the
 ground the plan's clearances were checked against.
@@ -64,20 +69,21 @@ def check_firmware(firmware: str) -> str:
     return firmware
 
 
-def preamble_items(firmware: str = "px4") -> int:
-    """Items before the first viewpoint: [home (ArduPilot),] take-off, speed change."""
-    return 3 if check_firmware(firmware) == "ardupilot" else 2
+def preamble_items(firmware: str = "px4", takeoff: bool = True) -> int:
+    """Items before the first viewpoint: [home (ArduPilot),] [take-off,] speed change."""
+    return (2 if check_firmware(firmware) == "ardupilot" else 1) + int(takeoff)
 
 
-def mission_item_count(num_viewpoints: int, firmware: str = "px4") -> int:
+def mission_item_count(num_viewpoints: int, firmware: str = "px4", takeoff: bool = True) -> int:
     """How many MAVLink items a mission of this many viewpoints has."""
-    return preamble_items(firmware) + ITEMS_PER_VIEWPOINT * num_viewpoints + POSTAMBLE_ITEMS
+    return preamble_items(firmware, takeoff) + ITEMS_PER_VIEWPOINT * num_viewpoints + POSTAMBLE_ITEMS
 
 
-def viewpoints_done(items_done: int, num_viewpoints: int, firmware: str = "px4") -> int:
+def viewpoints_done(items_done: int, num_viewpoints: int, firmware: str = "px4",
+                    takeoff: bool = True) -> int:
     """Viewpoints photographed once the vehicle reports ``items_done`` items complete (its
     current item's seq)."""
-    done = max(items_done - preamble_items(firmware), 0) // ITEMS_PER_VIEWPOINT
+    done = max(items_done - preamble_items(firmware, takeoff), 0) // ITEMS_PER_VIEWPOINT
     return int(min(done, num_viewpoints))
 
 
@@ -131,11 +137,12 @@ def viewpoints_to_waypoints(views: ViewSet, origin: tuple[float, float, float],
 
 
 def waypoints_to_raw_items(waypoints: list[MissionWaypoint], hold_s: float = 1.0,
-                           firmware: str = "px4", home_lla: tuple[float, float, float] | None = None
-                           ) -> list[RawMissionItem]:
+                           firmware: str = "px4", home_lla: tuple[float, float, float] | None = None,
+                           takeoff: bool = True) -> list[RawMissionItem]:
     """The MAVLink items of a waypoint list for ``firmware`` (see the module docstring); the
     mission flies at the first waypoint's speed. ``home_lla`` (latitude, longitude, altitude
-    AMSL of the take-off point) is ArduPilot's item 0 and is required for it."""
+    AMSL of the take-off point) is ArduPilot's item 0 and is required for it. Without
+    ``takeoff``: a continuation for a vehicle in the air."""
     if not waypoints:
         raise ValueError("a mission needs at least one waypoint")
     items: list[RawMissionItem] = []
@@ -146,9 +153,10 @@ def waypoints_to_raw_items(waypoints: list[MissionWaypoint], hold_s: float = 1.0
         items.append(RawMissionItem(0, MAV_FRAME_GLOBAL, MAV_CMD_NAV_WAYPOINT, 0.0, 0.0, 0.0, 0.0,
                                     int(round(lat * 1e7)), int(round(lon * 1e7)), float(alt)))
     first = waypoints[0]
-    # Take-off straight up (lat/lon 0: here; yaw NaN: keep the heading) to the first altitude.
-    items.append(RawMissionItem(len(items), MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_CMD_NAV_TAKEOFF,
-                                0.0, 0.0, 0.0, math.nan, 0, 0, first.relative_altitude_m))
+    if takeoff:
+        # Take-off straight up (lat/lon 0: here; yaw NaN: keep the heading) to the first altitude.
+        items.append(RawMissionItem(len(items), MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_CMD_NAV_TAKEOFF,
+                                    0.0, 0.0, 0.0, math.nan, 0, 0, first.relative_altitude_m))
     items.append(RawMissionItem(len(items), MAV_FRAME_MISSION, MAV_CMD_DO_CHANGE_SPEED,
                                 SPEED_TYPE_GROUND, first.speed_m_s, -1.0))
     for wp in waypoints:
@@ -233,16 +241,21 @@ CLIMB_MARGIN_M = 0.5
 """The take-off climb is checked from this far above the clearance over home."""
 
 
-def flight_path(views: ViewSet, home: np.ndarray, min_distance_m: float) -> np.ndarray:
+def flight_path(views: ViewSet, home: np.ndarray, min_distance_m: float,
+                start: np.ndarray | None = None) -> np.ndarray:
     """The path the vehicle flies, as checkable points: the take-off climb from
     ``min_distance_m`` above ``home`` (lower, the ground itself is within the clearance) to the
-    first viewpoint's altitude, the viewpoints, and the return at the last one's altitude to
-    above home (the vertical descent to land follows)."""
+    first viewpoint's altitude, or, for a continuation in the air, the vehicle's position
+    ``start``; the viewpoints; and the return at the last one's altitude to above home (the
+    vertical descent to land follows)."""
     home = np.asarray(home, float)
     first, last = views.positions[0], views.positions[-1]
-    climb_start = [home[0], home[1], min(home[2] + min_distance_m + CLIMB_MARGIN_M, first[2])]
-    return np.vstack([climb_start, [home[0], home[1], first[2]], views.positions,
-                      [home[0], home[1], last[2]]])
+    if start is not None:
+        begin = np.asarray(start, float).reshape(1, 3)
+    else:
+        begin = [[home[0], home[1], min(home[2] + min_distance_m + CLIMB_MARGIN_M, first[2])],
+                 [home[0], home[1], first[2]]]
+    return np.vstack([begin, views.positions, [home[0], home[1], last[2]]])
 
 
 def safe_takeoff_point(safety: SafetyChecker, min_distance_m: float, top_z: float,
@@ -273,23 +286,28 @@ def safe_takeoff_point(safety: SafetyChecker, min_distance_m: float, top_z: floa
 
 
 def validate_mission(views: ViewSet, limits: MissionLimits, safety: SafetyChecker | None,
-                     home: np.ndarray | None = None, firmware: str = "px4") -> list[str]:
+                     home: np.ndarray | None = None, firmware: str = "px4",
+                     start: np.ndarray | None = None) -> list[str]:
     """Every reason the mission must not fly; empty when it may. Without a proxy (``safety``
     None) the clearance check cannot be made, and that is itself a reason. With ``home`` (the
     take-off point, map metres) the take-off climb, the leg to the first viewpoint and the
-    return are checked like every other leg."""
+    return are checked like every other leg; with ``start`` too (a continuation in the air),
+    the leg from the vehicle's position to the first viewpoint instead of the climb."""
     problems: list[str] = []
     if len(views) == 0:
         return ["the mission has no viewpoints"]
     if not np.all(np.isfinite(views.positions)):
         return ["viewpoint positions contain NaN or inf"]
-    items = mission_item_count(len(views), firmware)
+    items = mission_item_count(len(views), firmware, takeoff=start is None)
     if items > limits.max_items:
         problems.append(f"{items} mission items, over the limit of {limits.max_items}")
+    if start is not None and (home is None or not np.all(np.isfinite(start))):
+        return problems + ["a continuation needs home and a finite start position"]
     path = views.positions if home is None else \
-        flight_path(views, home, limits.constraints.min_distance_to_proxy)
+        flight_path(views, home, limits.constraints.min_distance_to_proxy, start)
+    begin = ["take-off", "above home"] if start is None else ["vehicle position"]
     names = [str(i) for i in range(len(views))] if home is None else \
-        ["take-off", "above home"] + [str(i) for i in range(len(views))] + ["return above home"]
+        begin + [str(i) for i in range(len(views))] + ["return above home"]
     legs = np.linalg.norm(np.diff(path, axis=0), axis=1)
     if len(legs) and legs.max() > limits.max_leg_m:
         worst = int(legs.argmax())

@@ -25,6 +25,12 @@ ceiling) is served. Leaving the polygon or climbing over the ceiling in flight i
 vehicle returns to launch and lands (ArduPilot's default FENCE_ACTION; on PX4, GF_ACTION 3),
 taking no more photos, and the breach is logged in ``fence_breaches``.
 
+Capture log: with ``capture_log`` (``--capture-log FILE``) every photo is also appended to that
+file as it fires, one JSON object a line (the ``photo_log`` entry plus ``photo_index``, its
+0-based count in this run), flushed at once: the camera's trigger feed (or its SD card), which
+another process can tail during the flight (``recon_core.sim.inflight_camera``). start()
+truncates it; lines are appended at the file's end, so another writer's lines survive.
+
 Like PX4 SITL, the simulator sends to a UDP port on which the ground station listens: a client
 connects to ``udpin://0.0.0.0:<port>`` (or ``udpin://127.0.0.1:<port>``) for both.
 """
@@ -39,6 +45,8 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TextIO
 
 import pymap3d
 import shapely
@@ -129,6 +137,7 @@ class SimulatedVehicle:
         rate_hz: float = 20.0,
         firmware: str = "px4",
         other_ports: tuple[int, ...] = (),
+        capture_log: str | Path | None = None,
     ):
         if speed_m_s <= 0 or speedup <= 0 or climb_rate_m_s <= 0 or rate_hz <= 0:
             raise ValueError("speed, speedup, climb rate and rate must be positive")
@@ -140,6 +149,7 @@ class SimulatedVehicle:
         """Further ground-station links, as PX4 SITL serves QGroundControl on 14550 beside
         the API port: another station can change the mission mid-flight."""
         self.home = home
+        self.capture_log = Path(capture_log) if capture_log is not None else None
         self._default_speed_m_s = speed_m_s
         self._speedup = speedup
         self._climb_rate_m_s = climb_rate_m_s
@@ -161,12 +171,16 @@ class SimulatedVehicle:
         self._hold_left_s: float | None = None
         self._landed_after_rtl = False
         """Set by the flight loop when a return to launch touched down: disarm the server."""
+        self._report_hold = False
+        """Set when a HOLD was taken: the flight loop puts it in the heartbeat (see _on_flight_mode)."""
         self._gimbal_pitch_deg = 0.0
         self._gimbal_yaw_deg = 0.0
         self._gimbal_yaw_is_heading = False
         self._state = _Kinematics()
         self._sim_time_s = 0.0
         self._photos: list[dict] = []
+        self._capture_file: TextIO | None = None
+        self._captures_this_run = 0
         self._refusal: str | None = None
         """Why the last start was refused (the vehicle stayed on the ground), or None."""
         self._fence_items: list[MissionItem] = []
@@ -187,6 +201,11 @@ class SimulatedVehicle:
         """Open the MAVLink endpoint and start flying (idle on the ground until commanded)."""
         if self._mavsdk is not None:
             raise RuntimeError("the simulated vehicle is already running")
+        if self.capture_log is not None:
+            # Append mode: each line lands at the end even if someone else appended meanwhile.
+            self._capture_file = open(self.capture_log, "a", encoding="utf-8")
+            self._capture_file.truncate(0)
+            self._captures_this_run = 0
         self._mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.AUTOPILOT))
         for endpoint in [self.endpoint, *self.other_endpoints]:
             self._mavsdk.add_any_connection_with_handle(endpoint)
@@ -223,6 +242,9 @@ class SimulatedVehicle:
         if self._mavsdk is not None:
             self._mavsdk.destroy()
             self._mavsdk = None
+        if self._capture_file is not None:
+            self._capture_file.close()
+            self._capture_file = None
 
     def __enter__(self) -> SimulatedVehicle:
         self.start()
@@ -294,6 +316,14 @@ class SimulatedVehicle:
                 self._takeoff_requested = True
 
     def _on_flight_mode(self, result, flight_mode, _user_data) -> None:
+        if result == ActionServerResult.COMMAND_DENIED and flight_mode == FlightMode.HOLD:
+            # MAVSDK's action server (v4) denies every HOLD request whatever the allowed modes;
+            # the vehicle holds anyway, as PX4 and ArduPilot do, and shows HOLD in its heartbeat,
+            # which is what a ground station that got the refusal reads (MissionClient.hold).
+            with self._lock:
+                self._mission_mode = False
+                self._report_hold = True
+            return
         if result != ActionServerResult.SUCCESS:
             return
         with self._lock:
@@ -376,9 +406,12 @@ class SimulatedVehicle:
                 completed = self._step(dt_s)
                 snapshot = _Kinematics(**vars(self._state))
                 disarm, self._landed_after_rtl = self._landed_after_rtl, False
+                report_hold, self._report_hold = self._report_hold, False
             # MAVSDK calls go outside the lock: the server queues callbacks that take it.
             for _ in range(completed):
                 self._missions.set_current_item_complete()
+            if report_hold:
+                self._actions.set_flight_mode_internal(FlightMode.HOLD)
             if disarm:
                 self._actions.set_armed_state(False)
             self._publish(snapshot, publish_home=ticks % self._ticks_per_second == 0)
@@ -544,7 +577,7 @@ class SimulatedVehicle:
         latitude, longitude, altitude = self._geodetic(self._state)
         yaw = self._gimbal_yaw_deg if self._gimbal_yaw_is_heading else (
             self._state.heading_deg + self._gimbal_yaw_deg)
-        self._photos.append({
+        photo = {
             "item_index": self._current,
             "latitude_deg": latitude,
             "longitude_deg": longitude,
@@ -553,7 +586,12 @@ class SimulatedVehicle:
             "gimbal_pitch_deg": self._gimbal_pitch_deg,
             "gimbal_yaw_deg": yaw % 360.0,
             "time_s": time_s,
-        })
+        }
+        self._photos.append(photo)
+        if self._capture_file is not None:
+            self._capture_file.write(json.dumps({**photo, "photo_index": self._captures_this_run}) + "\n")
+            self._capture_file.flush()
+            self._captures_this_run += 1
 
     def _geodetic(self, state: _Kinematics) -> tuple[float, float, float]:
         latitude, longitude, altitude = pymap3d.enu2geodetic(state.east, state.north, state.up, *self.home)
@@ -599,6 +637,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser.add_argument("--speed", type=float, default=10.0, help="horizontal speed, m/s")
     parser.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per second")
     parser.add_argument("--photo-log", help="write the photo triggers here as JSON on exit")
+    parser.add_argument("--capture-log",
+                        help="append each photo trigger here as a JSON line as it fires (for tailing)")
     parser.add_argument("--firmware", choices=FIRMWARES, default="px4",
                         help="mission rules to enforce where PX4 and ArduPilot differ")
     args = parser.parse_args(argv)
@@ -608,7 +648,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         signal.signal(signum, lambda *_: stop_requested.set())
 
     vehicle = SimulatedVehicle(args.port, home=args.home, speed_m_s=args.speed,
-                               speedup=args.speedup, host=args.host, firmware=args.firmware)
+                               speedup=args.speedup, host=args.host, firmware=args.firmware,
+                               capture_log=args.capture_log)
     vehicle.start()
     print(f"simulated vehicle ready on {vehicle.endpoint}", flush=True)
     try:

@@ -41,6 +41,11 @@ Three departures from the paper, for the photogrammetry chain that judges the pl
   (the plans are compared at equal budgets); the target rises by ``target_growth`` instead,
   and the iterations go on (once the budget is full, each one trades views for better ones)
   until they or the time limit run out.
+
+Re-planning in flight (``PlanRequest.flown``, ``initial``): the photos taken stay in the
+evaluator as fixed views (counted in the predictions and the budget, never removed or moved),
+the rest of the mission replaces the grid start, and the iterations improve that rest; only
+the rest is returned.
 """
 
 from __future__ import annotations
@@ -64,7 +69,13 @@ from recon_core.planning.optimise import (
     pose_from,
     target_for,
 )
-from recon_core.planning.pipeline import PlanningContext, PlanRequest, Progress, register_planner
+from recon_core.planning.pipeline import (
+    PlanningContext,
+    PlanRequest,
+    Progress,
+    poses_of,
+    register_planner,
+)
 from recon_core.planning.smith_planner import nadir_lawn_mower, safe_height
 from recon_core.planning.zhou_planner import flyable_aims
 
@@ -218,7 +229,7 @@ def points_to_draw(config: IterativeConfig, max_images: int, num_views: int) -> 
 
 @register_planner("iterative", "the paper's planner (section 5.2): adaptive point sampling "
                   "and view initialisation, elimination and adjustment, iterated",
-                  IterativeConfig, fits_budget=True)
+                  IterativeConfig, fits_budget=True, replans=True)
 def plan_iterative(context: PlanningContext, request: PlanRequest, config: IterativeConfig,
                    progress: Progress) -> ViewSet:
     constraints = request.constraints
@@ -233,7 +244,15 @@ def plan_iterative(context: PlanningContext, request: PlanRequest, config: Itera
                               config.adjust_evaluations, target, min_gain=0.01)
     deadline = time.monotonic() + config.time_limit_s if config.time_limit_s else float("inf")
     budget = Budget(deadline)
-    if config.initial_grid_share and constraints.max_images:
+    flown = len(evaluator.add(poses_of(request.flown)))  # slots 0 .. flown-1, never edited
+
+    def movable(slots) -> list[int]:
+        return [slot for slot in slots if slot >= flown]
+
+    if request.initial is not None:
+        evaluator.add(poses_of(request.initial))
+        progress.report_values(1, evaluator)
+    elif config.initial_grid_share and constraints.max_images:
         altitude = min(max(safe_height(context, constraints), request.grid.flight_altitude),
                        constraints.max_altitude)
         grid = nadir_lawn_mower(context, request.camera, altitude, 0.6,
@@ -256,10 +275,10 @@ def plan_iterative(context: PlanningContext, request: PlanRequest, config: Itera
         touched = np.zeros(len(evaluator.points), dtype=bool)
         touched[selected] = True
         eliminate_redundant(evaluator, target, 0, progress.check_canceled, budget,
-                            slots=list(evaluator.views_seeing(touched)))
+                            slots=movable(evaluator.views_seeing(touched)))
         if constraints.max_images and len(evaluator) > constraints.max_images:
             eliminate_redundant(evaluator, target, constraints.max_images,
-                                progress.check_canceled)
+                                progress.check_canceled, slots=movable(evaluator.slots))
         if config.adjust_evaluations:
             alive = set(evaluator.slots)
             adjust_views(evaluator, [s for s in new_slots if s in alive], settings,
@@ -274,4 +293,4 @@ def plan_iterative(context: PlanningContext, request: PlanRequest, config: Itera
                 break
             target *= config.target_growth
             settings = dataclasses.replace(settings, cap=target)
-    return evaluator.view_set()
+    return evaluator.view_set(movable(evaluator.slots))

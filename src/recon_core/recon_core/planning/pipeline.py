@@ -49,6 +49,19 @@ class PlanRequest:
     tour: TourConfig = field(default_factory=TourConfig)
     photo_time_s: float = 2.0
     """Time spent at each viewpoint (stop, settle the gimbal, expose), for time estimates."""
+    flown: ViewSet | None = None
+    """Re-planning in flight: the views already photographed. They count in the predictions
+    and in ``max_images``, and are never moved, removed or returned."""
+    initial: ViewSet | None = None
+    """Re-planning in flight: the rest of the mission, the plan to improve (instead of a
+    planner's own start)."""
+    start: np.ndarray | None = None
+    """Re-planning in flight: where the vehicle is. The tour starts there (the leg to the
+    first view is checked like every other) and still ends at ``home``."""
+
+    @property
+    def replanning(self) -> bool:
+        return self.flown is not None or self.initial is not None or self.start is not None
 
 
 @dataclass
@@ -141,19 +154,30 @@ class PlannerEntry:
     """True for planners that plan within max_images and the flight time (the pipeline then
     trims to the flight time by removing the least useful views); False for fixed patterns,
     which are refused when over the budget."""
+    replans: bool = False
+    """True for planners that re-plan in flight (they honour ``PlanRequest.flown`` and
+    ``initial``)."""
 
 
 PLANNERS: dict[str, PlannerEntry] = {}
 
 
 def register_planner(name: str, description: str, config_type: type = ObliqueGridConfig,
-                     fits_budget: bool = False):
+                     fits_budget: bool = False, replans: bool = False):
     def decorate(fn):
         if name in PLANNERS:
             raise ValueError(f"planner {name!r} registered twice")
-        PLANNERS[name] = PlannerEntry(name, description, fn, config_type, fits_budget)
+        PLANNERS[name] = PlannerEntry(name, description, fn, config_type, fits_budget, replans)
         return fn
     return decorate
+
+
+def poses_of(views: ViewSet | None) -> list[Pose]:
+    return [] if views is None else [Pose(p, r) for p, r in zip(views.positions, views.rotations)]
+
+
+def flown_count(request: PlanRequest) -> int:
+    return 0 if request.flown is None else len(request.flown)
 
 
 def planner_config(request: PlanRequest):
@@ -231,6 +255,21 @@ def _validate(request: PlanRequest, context: PlanningContext) -> None:
     if constraints.max_images < 0 or constraints.max_flight_time_s < 0:
         raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
                             "max_images and max_flight_time_s must be >= 0 (0 = no limit)")
+    if request.replanning:
+        if not PLANNERS[request.planner].replans:
+            raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
+                                f"planner {request.planner!r} does not re-plan in flight; these do: "
+                                f"{sorted(n for n, e in PLANNERS.items() if e.replans)}")
+        if request.start is None or not np.all(np.isfinite(request.start)):
+            raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
+                                "a re-plan needs the vehicle's position (start), finite")
+        for name, views in (("flown", request.flown), ("initial", request.initial)):
+            if views is not None and not np.all(np.isfinite(views.positions)):
+                raise PlanningError(PlanningErrorCode.INVALID_REQUEST, f"{name} views contain NaN or inf")
+        if constraints.max_images and flown_count(request) >= constraints.max_images:
+            raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
+                                f"the {flown_count(request)} photos taken use the whole budget of "
+                                f"{constraints.max_images} images")
 
 
 def climb_over(start: np.ndarray, end: np.ndarray, context: PlanningContext,
@@ -293,40 +332,46 @@ def safe_tour(views: ViewSet, context: PlanningContext, request: PlanRequest,
         progress.check_canceled()
         return context.safety.legs_ok(starts, ends, constraints)
 
-    order = order_viewpoints(views.positions, home, request.tour,
-                             should_stop=progress.is_canceled, legs_ok=legs_ok)
+    start = None if request.start is None else np.asarray(request.start, dtype=float).reshape(1, 3)
+    order = order_viewpoints(views.positions, home if start is None else start[0], request.tour,
+                             should_stop=progress.is_canceled, legs_ok=legs_ok, end=home)
     progress.check_canceled()
     views = views.subset(order)
     positions = views.positions
-    bad = np.nonzero(~legs_ok(positions[:-1], positions[1:]))[0]
+    # In the air, the leg from the vehicle to the first view is checked too (chain[0]).
+    chain = positions if start is None else np.vstack([start, positions])
+    offset = len(chain) - len(positions)
+    bad = np.nonzero(~legs_ok(chain[:-1], chain[1:]))[0]
     if len(bad) == 0:
         return views, 0
     nadir = gimbal_to_optical(0.0, -90.0)
-    new_positions, new_rotations, start = [], [], 0
+    new_positions, new_rotations, begin = [], [], 0
     for leg in bad:
-        above = climb_over(positions[leg], positions[leg + 1], context, constraints)
+        above = climb_over(chain[leg], chain[leg + 1], context, constraints)
         if above is None:
-            ends = np.array([leg, leg + 1])
+            ends = np.array([end - offset for end in (leg, leg + 1) if end >= offset])
             others = [np.delete(positions, end, axis=0) for end in ends]
             reachable = [int(legs_ok(np.repeat(positions[end:end + 1], len(rest), axis=0), rest).sum())
                          for end, rest in zip(ends, others)]
             raise UnreachableView(
                 int(order[ends[int(np.argmin(reachable))]]),
-                f"no safe route from {np.round(positions[leg], 1).tolist()} to "
-                f"{np.round(positions[leg + 1], 1).tolist()}: a climb over the proxy is blocked "
+                f"no safe route from {np.round(chain[leg], 1).tolist()} to "
+                f"{np.round(chain[leg + 1], 1).tolist()}: a climb over the proxy is blocked "
                 f"or above max_altitude {constraints.max_altitude} m")
-        new_positions += [positions[start:leg + 1], above]
-        new_rotations += [views.rotations[start:leg + 1], np.stack([nadir, nadir])]
-        start = leg + 1
-    new_positions.append(positions[start:])
-    new_rotations.append(views.rotations[start:])
+        cut = leg + 1 - offset  # the climb goes before this view
+        new_positions += [positions[begin:cut], above]
+        new_rotations += [views.rotations[begin:cut], np.stack([nadir, nadir])]
+        begin = cut
+    new_positions.append(positions[begin:])
+    new_rotations.append(views.rotations[begin:])
     return ViewSet(np.vstack(new_positions), np.concatenate(new_rotations), views.camera), \
         2 * len(bad)
 
 
 def _flight_time(views: ViewSet, request: PlanRequest) -> tuple[np.ndarray, float, float]:
     home = np.asarray(request.home, dtype=float).reshape(3)
-    path = np.vstack([home, views.positions, home])
+    start = home if request.start is None else np.asarray(request.start, dtype=float).reshape(3)
+    path = np.vstack([start, views.positions, home])
     length = tour_length(path)
     return path, length, length / request.constraints.speed + request.photo_time_s * len(views)
 
@@ -334,12 +379,13 @@ def _flight_time(views: ViewSet, request: PlanRequest) -> tuple[np.ndarray, floa
 def _trim(views: ViewSet, keep: int, context: PlanningContext, request: PlanRequest,
           progress: Progress) -> ViewSet:
     """The ``keep`` views whose removal costs least in predicted reconstructability (the
-    min-max elimination run past its threshold)."""
+    min-max elimination run past its threshold), next to the views already flown."""
     evaluator = context.evaluator(request.predictor, request.camera)
-    evaluator.add([Pose(p, r) for p, r in zip(views.positions, views.rotations)])
-    eliminate_redundant(evaluator, target_for(request.predictor, 0.0), keep,
-                        progress.check_canceled, remove_redundant=False)
-    return evaluator.view_set()
+    flown = len(evaluator.add(poses_of(request.flown)))
+    movable = evaluator.add(poses_of(views))
+    eliminate_redundant(evaluator, target_for(request.predictor, 0.0), keep + flown,
+                        progress.check_canceled, slots=movable, remove_redundant=False)
+    return evaluator.view_set([slot for slot in evaluator.slots if slot >= flown])
 
 
 def plan_acquisition(context: PlanningContext, request: PlanRequest,
@@ -366,12 +412,13 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
         raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
                             f"all {len(proposal)} proposed viewpoints violate the constraints "
                             f"(first: {'; '.join(report.reasons(0))})")
-    if constraints.max_images and len(views) > constraints.max_images:
+    images_left = constraints.max_images - flown_count(request) if constraints.max_images else 0
+    if constraints.max_images and len(views) > images_left:
         if not entry.fits_budget:
             raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
                                 f"the plan needs {len(views)} images, over max_images "
                                 f"{constraints.max_images}: lower the overlap or fly higher")
-        views = _trim(views, constraints.max_images, context, request, progress)
+        views = _trim(views, images_left, context, request, progress)
     progress.check_canceled()
 
     ordered, climbs, unreachable = reachable_tour(views, context, request, progress)
@@ -390,10 +437,11 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
         raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
                             f"estimated flight time {flight_time:.0f} s is over the limit of "
                             f"{constraints.max_flight_time_s:.0f} s")
-    if constraints.max_images and len(ordered) > constraints.max_images:
+    if constraints.max_images and len(ordered) > images_left:
         raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
                             f"the plan needs {len(ordered)} images with the {climbs} climbs "
-                            f"over buildings, over max_images {constraints.max_images}")
+                            f"over buildings, over max_images {constraints.max_images}"
+                            + (f" less the {flown_count(request)} taken" if request.flown else ""))
     values = score_views(context, request, ordered, progress)
     result = PlanResult(ordered, path, length, flight_time, len(proposal),
                         int(len(proposal) - report.ok.sum()) + unreachable,
@@ -405,13 +453,14 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
 
 def score_views(context: PlanningContext, request: PlanRequest, views: ViewSet,
                 progress: Progress) -> np.ndarray | None:
-    """Predicted reconstructability of every sample point for a plan; None without samples."""
+    """Predicted reconstructability of every sample point for a plan (with the views already
+    flown); None without samples."""
     if context.samples is None or len(context.samples) == 0:
         return None
     progress.check_canceled()
     evaluator = context.evaluator(request.predictor, request.camera)
     try:
-        evaluator.add([Pose(p, r) for p, r in zip(views.positions, views.rotations)])
+        evaluator.add(poses_of(request.flown) + poses_of(views))
     except PredictionError as error:
         raise PlanningError(PlanningErrorCode.PREDICTOR_FAILED, error.message) from None
     return evaluator.values.copy()

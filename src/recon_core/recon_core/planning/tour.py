@@ -46,8 +46,9 @@ LegCheck = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 def order_viewpoints(positions: np.ndarray, home: np.ndarray, config: TourConfig | None = None,
                      should_stop: Callable[[], bool] | None = None,
-                     legs_ok: LegCheck | None = None) -> np.ndarray:
-    """Visiting order (indices into ``positions``) of a tour home -> all views -> home.
+                     legs_ok: LegCheck | None = None, end: np.ndarray | None = None) -> np.ndarray:
+    """Visiting order (indices into ``positions``) of a tour home -> all views -> home, or,
+    with ``end``, home -> all views -> end (a re-plan in the air starts where the vehicle is).
 
     Views at one position (a nadir and its obliques) form one station, visited in the order
     given; OR-Tools orders the stations on straight-line distances (millimetres), starting
@@ -75,7 +76,7 @@ def order_viewpoints(positions: np.ndarray, home: np.ndarray, config: TourConfig
         leg_state = None if legs_ok is None else _neighbour_legs(nodes, config, legs_ok)
         for _ in range(1 + (config.safe_leg_rounds if legs_ok is not None else 0)):
             penalised = None if leg_state is None else leg_state != SAFE
-            station_order = _solve(nodes, config, should_stop, penalised, station_order)
+            station_order = _solve(nodes, config, should_stop, penalised, station_order, end)
             if leg_state is None or (should_stop is not None and should_stop()):
                 break
             sequence = station_order + 1  # node ids
@@ -117,12 +118,15 @@ def _neighbour_legs(nodes: np.ndarray, config: TourConfig, legs_ok: LegCheck) ->
 
 
 def _solve(nodes: np.ndarray, config: TourConfig, should_stop: Callable[[], bool] | None,
-           penalised: np.ndarray | None, initial_order: np.ndarray) -> np.ndarray:
+           penalised: np.ndarray | None, initial_order: np.ndarray,
+           end: np.ndarray | None = None) -> np.ndarray:
     """Order of nodes[1:] (as indices from 0) in a closed tour from nodes[0], improved from
     ``initial_order``, which is returned when stopped before the search starts. Legs where
-    ``penalised`` (nodes x nodes) is True cost ``unsafe_leg_penalty_m`` more."""
+    ``penalised`` (nodes x nodes) is True cost ``unsafe_leg_penalty_m`` more. With ``end``,
+    the way back to nodes[0] costs the distance to ``end`` instead: an open tour ending there."""
     stop = should_stop or (lambda: False)
-    scaled = nodes * [1.0, 1.0, config.vertical_weight]
+    scale = np.array([1.0, 1.0, config.vertical_weight])
+    scaled = nodes * scale
     cost: list[list[int]] = []
     penalty = int(round(1000.0 * config.unsafe_leg_penalty_m))
     for start in range(0, len(nodes), COST_ROWS_PER_STEP):  # ~0.5 s for 3,000 stations
@@ -132,6 +136,9 @@ def _solve(nodes: np.ndarray, config: TourConfig, should_stop: Callable[[], bool
         block = block.astype(np.int64)
         if penalised is not None:
             block += penalty * penalised[start:start + COST_ROWS_PER_STEP]
+        if end is not None:
+            block[:, 0] = np.rint(1000.0 * cdist(scaled[start:start + COST_ROWS_PER_STEP],
+                                                 (np.asarray(end, dtype=float) * scale).reshape(1, 3))[:, 0])
         cost.extend(block.tolist())
     manager = pywrapcp.RoutingIndexManager(len(nodes), 1, 0)
     routing = pywrapcp.RoutingModel(manager)
