@@ -7,14 +7,17 @@
    predictor (with the pre-flight images), and, as the industry baseline, the densest oblique
    grid within the same image budget.
 3. mission_bridge uploads the iterative plan to the simulated MAVLink vehicle (MAVSDK server
-   plugins: a simulator, not an autopilot) and flies it.
-4. Both plans are rendered at their poses, reconstructed by the simulation lab's chain
-   (pycolmap, SGBM) from GNSS-noisy poses, aligned to the true scene and scored, like
-   `recon eval planner`.
+   plugins: a simulator, not an autopilot) and flies it. Every --replan-every photos the
+   vehicle holds and view_planner re-plans the rest: the photos taken, rendered at the
+   vehicle's true poses by sim_camera (a simulation fake of the camera driver) and streamed
+   back, join the pre-flight images of the learned predictor.
+4. Both plans (the iterative one as flown) are rendered at their poses, reconstructed by the
+   simulation lab's chain (pycolmap, SGBM) from GNSS-noisy poses, aligned to the true scene
+   and scored, like `recon eval planner`.
 
 out/demo/ gets report.html (one page for a browser), summary.md and summary.json, the
-pre-flight bag, the mission exports, the photo log, a flight log, the lab's runs and the
-nodes' logs. Not in it yet: re-planning during the flight (README, onsite loop).
+pre-flight bag, the mission exports, the photo and capture logs, a flight log, the lab's runs
+and the nodes' logs.
 """
 
 from __future__ import annotations
@@ -67,7 +70,10 @@ def write_params(path: Path, nodes: list[str], out: Path, args: argparse.Namespa
     params["/recon_predictor"]["ros__parameters"].update(preflight_dir=preflight)
     params["/mission_bridge"]["ros__parameters"].update(
         mavlink_endpoint=f"udpin://127.0.0.1:{port}", export_dir=str(out / "mission"),
-        speed=args.speed, home=[float(v) for v in home])
+        speed=args.speed, home=[float(v) for v in home], replan_time_limit_s=args.replan_time)
+    params["/sim_camera"] = {"ros__parameters": {
+        "capture_log": str(out / "capture_log.jsonl"), "scene_path": str(args.scene),
+        "crop_size": float(args.crop_size)}}
     path.write_text(yaml.safe_dump(params, sort_keys=False))
     return path
 
@@ -183,10 +189,12 @@ def run(args: argparse.Namespace) -> dict:
         vehicle = subprocess.Popen(
             [sys.executable, "-m", "recon_core.flight.vehicle_sim", "--port", str(port),
              "--home", f"{lat},{lon},{alt}", "--speed", str(args.speed),
-             "--speedup", str(args.speedup), "--photo-log", str(out / "photo_log.json")],
+             "--speedup", str(args.speedup), "--photo-log", str(out / "photo_log.json"),
+             "--capture-log", str(out / "capture_log.jsonl")],
             stdout=open(out / "vehicle.log", "w"), stderr=subprocess.STDOUT)
         flight_graph = NodeGraph(read_graph_config(write_params(
-            out / "graph_params_flight.yaml", ["mission_bridge"], out, args, port, domain_id, home,
+            out / "graph_params_flight.yaml", ["mission_bridge", "sim_camera"], out, args, port,
+            domain_id, home,
             scene)), echo=False)
         flight_graph.start()
         print(f"[demo] vehicle on udp {port}, taking off at ({home[0]:.0f}, {home[1]:.0f}) m", flush=True)
@@ -222,12 +230,15 @@ def run(args: argparse.Namespace) -> dict:
         stages.done(f"oblique baseline ({len(viewpoints_from_msg(plans['oblique'].viewpoints))} "
                     f"views at {overlap:.0%} overlap, {altitude:.0f} m)")
 
-        track = []
+        track, replans = [], []
         last_print = [0.0]
 
         def on_feedback(f):
             track.append((time.monotonic(), f.current_item, f.position.x, f.position.y,
                           f.position.z))
+            if f.last_replan and (not replans or replans[-1]["note"] != f.last_replan):
+                replans.append({"after_photos": int(f.current_item), "note": f.last_replan})
+                print(f"[demo] re-plan after {f.current_item} photos: {f.last_replan}", flush=True)
             if time.monotonic() - last_print[0] > 2.0:
                 last_print[0] = time.monotonic()
                 print(f"[demo] flying: photo {f.current_item}/{f.total_items} at "
@@ -235,12 +246,17 @@ def run(args: argparse.Namespace) -> dict:
 
         _until(executor, mission_client.server_is_ready, 90.0, f"mission_bridge; see {out / 'logs'}")
         mission = _call_action(executor, mission_client,
-                               ExecuteMission.Goal(viewpoints=plans["iterative"].viewpoints, start=True),
+                               ExecuteMission.Goal(viewpoints=plans["iterative"].viewpoints, start=True,
+                                                   replan_every=args.replan_every),
                                args.timeout_s, on_feedback)
         if mission.error_code != 0:
             raise RuntimeError(f"mission failed ({mission.error_code}): {mission.message}")
+        flown = viewpoints_from_msg(mission.flown_viewpoints)
         summary["mission"] = {"photos_taken": mission.photos_taken, "message": mission.message,
-                              "wall_time_s": mission.flight_time_s, "speedup": args.speedup}
+                              "wall_time_s": mission.flight_time_s, "speedup": args.speedup,
+                              "replan_every": args.replan_every, "replans": mission.replans,
+                              "replans_kept_old": mission.replans_kept_old,
+                              "replan_hold_s": mission.replan_hold_s, "replan_notes": replans}
         _write_track(out / "flight_log.csv", track)
         stages.done(f"flight ({mission.photos_taken} photos, simulated at {args.speedup:g}x)")
     finally:
@@ -257,17 +273,17 @@ def run(args: argparse.Namespace) -> dict:
             except subprocess.TimeoutExpired:
                 vehicle.kill()
 
-    photos = _photo_errors(out / "photo_log.json", viewpoints_from_msg(plans["iterative"].viewpoints),
-                           scene.origin)
+    photos = _photo_errors(out / "photo_log.json", flown, scene.origin)
     summary["photos"] = photos
     summary["runs"] = {}
     for name, plan in plans.items():
-        summary["runs"][name] = _score(out, name, plan, scene, sim, lab.threshold, proxy, args)
+        views = flown if name == "iterative" else viewpoints_from_msg(plan.viewpoints)
+        summary["runs"][name] = _score(out, name, plan, views, scene, sim, lab.threshold, proxy, args)
         stages.done(f"{name}: rendered, reconstructed and scored")
     summary["threshold_m"] = lab.threshold
     summary["stages_s"] = stages.seconds
     summary["total_s"] = float(sum(stages.seconds.values()))
-    figures = _figures(out, scene, proxy, plans, track, summary, lab.threshold)
+    figures = _figures(out, scene, proxy, plans, track, summary, lab.threshold, flown)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     _write_markdown(out / "summary.md", summary)
     _write_report(out / "report.html", summary, figures)
@@ -337,16 +353,15 @@ def _photo_errors(path: Path, views, origin) -> dict:
             "mean_position_error_m": float(errors.mean())}
 
 
-def _score(out: Path, name: str, plan, scene, sim, threshold: float, proxy, args) -> dict:
-    """Fly ``plan`` in the simulation lab (render at its poses, reconstruct from noisy ones),
-    score it against the true scene, and predict it on the proxy for the maps."""
+def _score(out: Path, name: str, plan, views, scene, sim, threshold: float, proxy, args) -> dict:
+    """Fly ``views`` (the plan, or what was flown of it) in the simulation lab (render at its
+    poses, reconstruct from noisy ones), score it against the true scene, and predict it on
+    the proxy for the maps."""
     from recon_core.geometry.camera import ViewSet
     from recon_core.geometry.views_io import save_views
-    from recon_core.msgconv import viewpoints_from_msg
     from recon_core.sim.dataset import recorded_poses
     from recon_core.sim.planner_eval import score_flight
 
-    views = viewpoints_from_msg(plan.viewpoints)
     views = ViewSet(views.positions, views.rotations, sim.camera)
     directory = out / "lab" / "runs" / name
     directory.mkdir(parents=True, exist_ok=True)
@@ -375,7 +390,7 @@ def _predicted(proxy, views, args) -> tuple[np.ndarray, np.ndarray]:
     return evaluator.values, samples.positions
 
 
-def _figures(out: Path, scene, proxy, plans, track, summary, threshold: float) -> dict:
+def _figures(out: Path, scene, proxy, plans, track, summary, threshold: float, flown) -> dict:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -394,8 +409,11 @@ def _figures(out: Path, scene, proxy, plans, track, summary, threshold: float) -
         views = viewpoints_from_msg(plans[name].viewpoints)
         axis.plot(path[:, 0], path[:, 1], "-", color="tab:orange", lw=0.7, label="planned path")
         if name == "iterative" and track:
-            flown = np.array([(x, y) for _, _, x, y, _ in track])
-            axis.plot(flown[:, 0], flown[:, 1], ".", color="tab:blue", ms=1.2, label="flown (telemetry)")
+            flown_track = np.array([(x, y) for _, _, x, y, _ in track])
+            axis.plot(flown_track[:, 0], flown_track[:, 1], ".", color="tab:blue", ms=1.2,
+                      label="flown (telemetry)")
+            axis.scatter(flown.positions[:, 0], flown.positions[:, 1], marker="x", s=22,
+                         color="tab:red", linewidths=0.8, label="photos taken (after re-plans)")
         scatter = axis.scatter(views.positions[:, 0], views.positions[:, 1], c=views.positions[:, 2],
                                s=14, cmap="viridis", edgecolors="k", linewidths=0.3)
         axis.set_title(f"{name}: {len(views)} views", fontsize=10)
@@ -465,7 +483,11 @@ def _run_rows(summary: dict) -> list[tuple[str, str]]:
     photos, proxy = summary["photos"], summary["proxy"]
     rows = [("step", "wall time")] + [(name, f"{seconds:.0f} s")
                                       for name, seconds in summary["stages_s"].items()]
+    mission = summary["mission"]
     rows += [("total", f"{summary['total_s'] / 60:.1f} min"),
+             (f"re-plans in flight (every {mission['replan_every']} photos): replaced / kept the old",
+              f"{mission['replans']} / {mission['replans_kept_old']}, vehicle held "
+              f"{mission['replan_hold_s']:.0f} s in all"),
              ("streamed proxy: true roofs' distance to it, median / p90",
               f"{proxy['roof_distance_median_m']:.2f} / {proxy['roof_distance_p90_m']:.2f} m"),
              ("photos taken by the simulated vehicle", f"{photos['logged']} of {photos['planned']}"),
@@ -510,7 +532,10 @@ def _write_report(path: Path, summary: dict, figures: dict) -> None:
             f"{baseline['altitude_m']:.0f} m, stations over the proxy's footprint: the lowest and "
             f"densest within the same {summary['budget_images']}-image budget) as the baseline. The "
             "iterative plan was flown by mission_bridge on this repository's simulated vehicle "
-            "(MAVSDK server plugins, not an autopilot). Both plans were then rendered, "
+            f"(MAVSDK server plugins, not an autopilot); every {summary['mission']['replan_every']} "
+            "photos the vehicle held and view_planner re-planned the rest, with the photos taken "
+            "(rendered at the vehicle's true poses by sim_camera and streamed back) among the "
+            "learned predictor's images. The iterative plan as flown and the baseline were then rendered, "
             "reconstructed by the lab's chain (pycolmap, SGBM) from GNSS-noisy poses, aligned to "
             f"the true scene and scored at {summary['threshold_m']:.3f} m."],
             _run_rows(summary)),
@@ -518,6 +543,11 @@ def _write_report(path: Path, summary: dict, figures: dict) -> None:
                             "lie; completeness: distance within which 80 % of the true surface "
                             "has a reconstructed point ('-': beyond the 1 m search)."],
                 _metric_rows(summary)),
+        Section("Re-plans in flight", ["Each re-plan as the bridge reported it: the photos taken "
+                                       "by then, and the planner's predicted mean reconstructability "
+                                       "of the old rest and the new one."],
+                [("after photos", "what happened")]
+                + [(str(r["after_photos"]), r["note"]) for r in summary["mission"]["replan_notes"]]),
         Section("Plans", figures=[(figures["plans"], "the streamed proxy (grey, by height), each "
                                                      "plan's views (by altitude) and path, and the "
                                                      "flown track")]),
@@ -548,6 +578,10 @@ def main(argv=None) -> int:
     parser.add_argument("--max-altitude", type=float, default=120.0,
                         help="highest altitude the baseline grid may climb to (m)")
     parser.add_argument("--sample-spacing", type=float, default=3.0)
+    parser.add_argument("--replan-every", type=int, default=25,
+                        help="re-plan the rest of the flight every this many photos (0 = never)")
+    parser.add_argument("--replan-time", type=float, default=15.0,
+                        help="search time of each re-plan (s; the vehicle holds meanwhile)")
     parser.add_argument("--speed", type=float, default=10.0, help="vehicle speed (m/s)")
     parser.add_argument("--speedup", type=float, default=25.0,
                         help="simulated time runs this much faster than real time")

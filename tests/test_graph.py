@@ -702,21 +702,21 @@ def test_replanning_in_flight_replaces_the_rest_and_the_vehicle_flies_it(graph):
 
 
 def test_a_failed_replan_leaves_the_old_mission_running(graph, planned):
-    """The last plan had a 5-image budget and 5 photos are taken when the re-plan comes:
-    view_planner answers NO_FEASIBLE_PLAN, and the vehicle flies the old mission on, every
-    photo where it was planned."""
+    """A mission view_planner did not plan (the first stations of the oblique plan): at the
+    re-plan it answers NO_PLAN, and the vehicle flies the old mission on, every photo where it
+    was planned."""
     from recon_interfaces.action import ExecuteMission
 
     ensure_active(graph)
     vehicle = graph["fleet"].start(speedup=IN_FLIGHT_SPEEDUP)
-    _iterative_plan(graph, max_images=5)
     views = viewpoints_from_msg(planned[0].viewpoints).subset(np.arange(0, 45, 5))  # 9 stations
     goal = ExecuteMission.Goal(viewpoints=_views_msg(views), start=True, replan_every=5)
     accepted, result, feedback, _ = send_goal(graph, "execute", goal, timeout_s=240.0)
     assert accepted and result.error_code == 0, result.message + _logs(graph["out"], "")
     assert (result.replans, result.replans_kept_old) == (0, 1)
     notes = [f.last_replan for f in feedback if f.last_replan]
-    assert notes and "whole budget" in notes[-1] and "old mission goes on" in notes[-1], notes
+    assert notes and "not planned on this view_planner" in notes[-1], notes
+    assert "old mission goes on" in notes[-1], notes
     taken = _photo_positions(vehicle.photo_log, graph["scene"].origin)
     assert len(taken) == result.photos_taken == 9
     assert np.linalg.norm(taken - views.positions, axis=1).max() < PHOTO_TOLERANCE_M

@@ -613,6 +613,10 @@ class MissionBridgeNode(LifecycleNode):
         if goal_handle.is_cancel_requested:
             return None  # the monitor answers the cancel; the vehicle holds
         new_segment = None
+        if new_rest is not None and len(new_rest) == len(rest) and np.allclose(
+                new_rest.positions, rest.positions, atol=0.01) and np.allclose(
+                new_rest.rotations, rest.rotations, atol=1e-4):
+            new_rest, note = None, f"{note}: the rest stays as it was, nothing uploaded"
         if new_rest is not None:
             problems = validate_mission(new_rest, limits, self.safety, home=self.home,
                                         firmware=self.firmware, start=position)

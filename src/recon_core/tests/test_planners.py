@@ -374,3 +374,23 @@ def test_open_tour_ends_at_its_end_point():
     back = order_viewpoints(positions, np.array([60.0, 0.0, 30.0]), TourConfig(time_limit_s=0.2),
                             end=np.array([-10.0, 0.0, 30.0]))
     np.testing.assert_array_equal(positions[back][:, 0], [40.0, 30.0, 20.0, 10.0, 0.0])
+
+
+def test_elimination_out_of_time_meets_the_image_budget_in_one_step(small):
+    """With its time up, the elimination still cuts to max_views, but at once, most redundant
+    first, instead of one removal (and its re-predictions) at a time: a dense zhou2020 start
+    then meets its time limit."""
+    from recon_core.planning.optimise import Budget, eliminate_redundant
+
+    rng = np.random.default_rng(8)
+    poses = [random_pose(rng, small) for _ in range(60)]
+    runs = {}
+    for name, budget in (("unlimited", Budget()), ("out of time", Budget(deadline=0.0))):
+        evaluator = IncrementalEvaluator(small.samples.positions, small.samples.normals, CAMERA,
+                                         small.caster, make_predictor("smith"))
+        evaluator.add(poses)
+        work = evaluator.points_predicted
+        removed = eliminate_redundant(evaluator, 0.5, 10, lambda: None, budget)
+        runs[name] = (removed, len(evaluator), evaluator.points_predicted - work)
+    assert runs["unlimited"][:2] == runs["out of time"][:2] == (50, 10)
+    assert runs["out of time"][2] < runs["unlimited"][2] / 5, runs

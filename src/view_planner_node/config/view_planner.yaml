@@ -44,3 +44,5 @@
     replan_time_limit_s: 20.0
     inflight_topic_prefix: /inflight/camera
     max_inflight_images: 500
+    # A re-plan with learned_images waits up to this long (s) for the photos taken to arrive.
+    inflight_wait_s: 10.0

@@ -7,10 +7,11 @@ reports feedback per planner iteration, honours cancel, and publishes the result
 ~/path (nav_msgs/Path) and ~/viewpoints (ViewpointArray). The sample points come from
 /proxy/samples, or are drawn from the mesh until they arrive.
 
-~/replan (ReplanMission) re-plans the rest of the last mission planned here, in flight: the
-photos taken count as fixed views, and the in-flight photos received on
-``<inflight_topic_prefix>/image_raw`` and ``/pose`` (paired by stamp) join the pre-flight
-images of the image-aware predictor (README, "In-flight re-planning").
+~/replan (ReplanMission) re-plans the rest of a mission planned here, in flight (the mission is
+recognised by its viewpoints: the photos taken followed by the rest, as a plan or an earlier
+re-plan of this node returned them): the photos taken count as fixed views, and the in-flight
+photos received on ``<inflight_topic_prefix>/image_raw`` and ``/pose`` (paired by stamp) join
+the pre-flight images of the image-aware predictor (README, "In-flight re-planning").
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import dataclasses
 import threading
 import time
 import traceback
+from collections import OrderedDict
 
 import numpy as np
 import rclpy
@@ -51,7 +53,7 @@ from recon_core.planning.parameters import parse_parameters_text
 from recon_core.planning.pipeline import PLANNERS, score_views
 from recon_core.planning.tour import TourConfig
 from recon_core.prediction.inflight_images import InflightImages
-from recon_core.prediction.predictors import PredictorOptions
+from recon_core.prediction.predictors import IMAGE_PREDICTORS, PredictorOptions
 from recon_interfaces.action import PlanAcquisition, ReplanMission
 from recon_interfaces.msg import ProxyMesh, SamplePoints, ViewpointArray
 
@@ -59,6 +61,8 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 Result = PlanAcquisition.Result
 ReplanResult = ReplanMission.Result
+MISSIONS_KEPT = 32
+"""Plans (and re-plans) remembered for ~/replan, the oldest forgotten first."""
 INFLIGHT_QOS = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
 
@@ -77,6 +81,7 @@ PARAMETER_DESCRIPTIONS = {
     "image_height": "default camera height (px)",
     "image_width": "default camera width (px)",
     "inflight_topic_prefix": "in-flight photos: <prefix>/image_raw and <prefix>/pose; empty = none",
+    "inflight_wait_s": "how long a re-plan with an image-aware predictor waits for the photos taken (s)",
     "max_inflight_images": "most in-flight photos held for re-planning (the oldest go first)",
     "max_altitude": "default altitude band top (m)",
     "min_altitude": "default altitude band floor (m)",
@@ -136,8 +141,9 @@ class ViewPlannerNode(Node):
 
         self.replan_time_limit_s = p("replan_time_limit_s", 20.0).value
         self.inflight = InflightImages(max_images=p("max_inflight_images", 500).value)
-        self.last_request: PlanRequest | None = None
-        """The request of the last plan made here: what ~/replan re-plans."""
+        self.inflight_wait_s = p("inflight_wait_s", 10.0).value
+        self.missions: OrderedDict[bytes, PlanRequest] = OrderedDict()
+        """The requests of the plans made here, by their viewpoints: what ~/replan re-plans."""
 
         self.group = ReentrantCallbackGroup()
         self.planning_context: PlanningContext | None = None
@@ -312,7 +318,7 @@ class ViewPlannerNode(Node):
             context = self._wait_for_context(canceled)
             request = self.request_from_goal(goal_handle.request)
             plan = plan_acquisition(context, request, Progress(report, canceled))
-            self.last_request = request
+            self._remember(plan.views, request)
         except PlanningError as error:
             result.error_code, result.message = int(error.code), error.message
             result.planning_time_s = time.perf_counter() - started
@@ -347,19 +353,33 @@ class ViewPlannerNode(Node):
                                f"{result.mean_reconstructability:.2f}")
         return result
 
+    @staticmethod
+    def _mission_key(positions: np.ndarray) -> bytes:
+        """A mission's viewpoints as they cross the interface (float32), to the centimetre."""
+        return np.round(np.asarray(positions, np.float32).astype(np.float64), 2).tobytes()
+
+    def _remember(self, views: ViewSet, request: PlanRequest) -> None:
+        with self.planning_lock:
+            self.missions[self._mission_key(views.positions)] = request
+            while len(self.missions) > MISSIONS_KEPT:
+                self.missions.popitem(last=False)
+
     def replan_request(self, goal) -> PlanRequest:
-        """The last plan's request with the flight so far: the photos taken, the rest, where
-        the vehicle is, and the re-plan's time limit."""
-        if self.last_request is None:
-            raise PlanningError(PlanningErrorCode.NO_PLAN,
-                                "no plan was made on this view_planner: nothing to re-plan")
-        request = self.last_request
+        """The request of the plan whose viewpoints are the photos taken followed by the rest,
+        with the flight so far: the photos taken, the rest, where the vehicle is, and the
+        re-plan's time limit."""
         try:
             flown, rest = viewpoints_from_msg(goal.flown), viewpoints_from_msg(goal.remaining)
         except ValueError as error:
             raise PlanningError(PlanningErrorCode.INVALID_REQUEST, f"bad viewpoints: {error}") from None
         if not len(rest):
             raise PlanningError(PlanningErrorCode.INVALID_REQUEST, "no remaining viewpoints to re-plan")
+        with self.planning_lock:
+            request = self.missions.get(self._mission_key(np.vstack([flown.positions, rest.positions])))
+        if request is None:
+            raise PlanningError(PlanningErrorCode.NO_PLAN, (
+                f"the mission ({len(flown)} photos taken + {len(rest)} to go) was not planned on "
+                f"this view_planner (or not among its last {MISSIONS_KEPT} plans): nothing to re-plan"))
         limit = float(goal.time_limit_s) or self.replan_time_limit_s
         if not (np.isfinite(limit) and limit > 0):
             raise PlanningError(PlanningErrorCode.INVALID_REQUEST, "time_limit_s must be positive")
@@ -390,6 +410,12 @@ class ViewPlannerNode(Node):
         try:
             request = self.replan_request(goal_handle.request)
             context = self._wait_for_context(canceled)
+            if context.preflight is not None and request.predictor in IMAGE_PREDICTORS.values():
+                # The camera driver's photos may trail the photo count: give them a moment.
+                deadline = time.monotonic() + self.inflight_wait_s
+                while len(self.inflight) < len(request.flown) and time.monotonic() < deadline \
+                        and not canceled():
+                    time.sleep(0.1)
             preflight, joined = self.inflight.join(context.preflight)
             if joined:  # a context of its own: the predictors bind the images they are given
                 context = PlanningContext(context.mesh, context.samples, context.safety,
@@ -397,6 +423,10 @@ class ViewPlannerNode(Node):
             progress = Progress(report, canceled)
             before = score_views(context, request, request.initial, progress)
             plan = plan_acquisition(context, request, progress)
+            self._remember(ViewSet(np.vstack([request.flown.positions, plan.views.positions]),
+                                   np.concatenate([request.flown.rotations, plan.views.rotations]),
+                                   request.camera), dataclasses.replace(request, flown=None,
+                                                                        initial=None, start=None))
         except PlanningError as error:
             result.error_code, result.message = int(error.code), error.message
             result.planning_time_s = time.perf_counter() - started

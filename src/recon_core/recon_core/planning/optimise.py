@@ -76,7 +76,9 @@ def eliminate_redundant(evaluator: IncrementalEvaluator, threshold: float, max_v
 
     A lazy max-heap keeps the redundancies: removing a view can only lower the values of the
     points it saw, so a stale entry is an upper bound and is recomputed only when it reaches
-    the top.
+    the top. Once the budget's time is up, the views still over ``max_views`` go in one step,
+    most redundant first by the values known then (views whose redundancy was not computed
+    in time go last), so a dense start meets the image budget without overrunning the time.
     """
     budget = budget or Budget()
     candidates = evaluator.slots if slots is None else list(slots)
@@ -85,13 +87,18 @@ def eliminate_redundant(evaluator: IncrementalEvaluator, threshold: float, max_v
     heap = []
     for slot in candidates:
         check_canceled()
-        heap.append((-redundancy(evaluator, slot, threshold), slot, edits))
+        known = not budget.expired()
+        heap.append((-redundancy(evaluator, slot, threshold) if known else np.inf, slot, edits))
     heapq.heapify(heap)
     removed = 0
     alive = set(candidates)
     while heap:
         check_canceled()
         over_budget = bool(max_views) and len(evaluator) > max_views
+        if over_budget and budget.expired():
+            excess = [slot for _, slot, _ in sorted(heap) if slot in alive][:len(evaluator) - max_views]
+            evaluator.remove(excess)
+            return removed + len(excess)
         if not over_budget and budget.expired():
             break
         negative, slot, stamp = heapq.heappop(heap)
