@@ -68,6 +68,9 @@ Result = ExecuteMission.Result
 LANDED_GRACE_S = 2.0
 """How long a vehicle seen disarmed keeps its chance to report the mission's last item done
 (the report and the disarm travel separately) before the goal ends as landed early."""
+PROGRESS_SWITCH_TIMEOUT_S = 5.0
+"""How long the bridge waits, after uploading a re-planned rest, for the vehicle to report
+that mission's progress (item 0 of its items) before it resumes."""
 MIN_PHOTOS_TO_REPLAN = 2
 """A re-plan happens only while at least this many photos of the mission are left."""
 
@@ -638,6 +641,12 @@ class MissionBridgeNode(LifecycleNode):
                             f"the re-planned rest did not upload ({error}) and the vehicle no "
                             "longer holds the old mission: it holds position"))
                     note = f"the re-planned rest did not upload ({error})"
+        if new_segment is not None:
+            # Until the vehicle reports the new mission's progress, the old one's (a later item
+            # of a longer mission) would read as photos taken, or as a mission gone back.
+            deadline = time.monotonic() + PROGRESS_SWITCH_TIMEOUT_S
+            while client.progress() != (0, len(new_segment.items)) and time.monotonic() < deadline:
+                time.sleep(0.05)
         try:
             client.start()  # the new rest from its first item, or the old one where it stopped
         except MavlinkClientError as error:
