@@ -319,20 +319,8 @@ class ViewPlannerNode(Node):
             request = self.request_from_goal(goal_handle.request)
             plan = plan_acquisition(context, request, Progress(report, canceled))
             self._remember(plan.views, request)
-        except PlanningError as error:
-            result.error_code, result.message = int(error.code), error.message
-            result.planning_time_s = time.perf_counter() - started
-            if error.code == PlanningErrorCode.CANCELED:
-                goal_handle.canceled()
-            else:
-                self.get_logger().warn(f"planning failed: {error.message}")
-                goal_handle.abort()
-            return result
         except Exception as error:  # answer the goal whatever went wrong inside
-            self.get_logger().error(f"planning crashed: {traceback.format_exc()}")
-            result.error_code, result.message = Result.INTERNAL_ERROR, f"internal error: {error}"
-            goal_handle.abort()
-            return result
+            return self._failed(goal_handle, result, error, started, "planning")
 
         header_stamp = self.get_clock().now().to_msg()
         fill_viewpoints(result.viewpoints, plan.views)
@@ -363,6 +351,23 @@ class ViewPlannerNode(Node):
             self.missions[self._mission_key(views.positions)] = request
             while len(self.missions) > MISSIONS_KEPT:
                 self.missions.popitem(last=False)
+
+    def _failed(self, goal_handle, result, error: Exception, started: float, what: str):
+        """End a goal that raised: a PlanningError's code and message (CANCELED as canceled),
+        anything else as INTERNAL_ERROR with the traceback logged."""
+        if isinstance(error, PlanningError):
+            result.error_code, result.message = int(error.code), error.message
+        else:
+            self.get_logger().error(f"{what} crashed: {traceback.format_exc()}")
+            result.error_code, result.message = Result.INTERNAL_ERROR, f"internal error: {error}"
+        result.planning_time_s = time.perf_counter() - started
+        if isinstance(error, PlanningError) and error.code == PlanningErrorCode.CANCELED:
+            goal_handle.canceled()
+        else:
+            if isinstance(error, PlanningError):
+                self.get_logger().warn(f"{what} failed: {error.message}")
+            goal_handle.abort()
+        return result
 
     def replan_request(self, goal) -> PlanRequest:
         """The request of the plan whose viewpoints are the photos taken followed by the rest,
@@ -427,20 +432,8 @@ class ViewPlannerNode(Node):
                                    np.concatenate([request.flown.rotations, plan.views.rotations]),
                                    request.camera), dataclasses.replace(request, flown=None,
                                                                         initial=None, start=None))
-        except PlanningError as error:
-            result.error_code, result.message = int(error.code), error.message
-            result.planning_time_s = time.perf_counter() - started
-            if error.code == PlanningErrorCode.CANCELED:
-                goal_handle.canceled()
-            else:
-                self.get_logger().warn(f"re-planning failed: {error.message}")
-                goal_handle.abort()
-            return result
         except Exception as error:  # answer the goal whatever went wrong inside
-            self.get_logger().error(f"re-planning crashed: {traceback.format_exc()}")
-            result.error_code, result.message = ReplanResult.INTERNAL_ERROR, f"internal error: {error}"
-            goal_handle.abort()
-            return result
+            return self._failed(goal_handle, result, error, started, "re-planning")
         fill_viewpoints(result.viewpoints, plan.views)
         result.viewpoints.header.frame_id = "map"
         result.viewpoints.header.stamp = self.get_clock().now().to_msg()
