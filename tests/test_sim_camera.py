@@ -160,7 +160,8 @@ def test_each_photo_of_a_flight_is_published_at_its_true_pose(ros_context, tmp_p
             handle.write('{"latitude_deg": 52.1, "longitu\n')
             handle.write(json.dumps({"photo_index": len(photos)}) + "\n")
             handle.write(json.dumps(next_photo) + "\n")
-        spin_until(lambda: len(received["pose"]) > len(photos)
+        # The small messages may come before the large image: wait for all of them.
+        spin_until(lambda: min(len(received[k]) for k in ("image", "info", "pose")) > len(photos)
                    and received["status"][-1]["rendered"] > len(photos), 20.0, "the photo after the faults")
         assert received["status"][-1] == {"rendered": len(photos) + 1, "failed": 1, "skipped_lines": 1}
         assert len(received["image"]) == len(received["pose"]) == len(photos) + 1
