@@ -394,3 +394,26 @@ def test_elimination_out_of_time_meets_the_image_budget_in_one_step(small):
         runs[name] = (removed, len(evaluator), evaluator.points_predicted - work)
     assert runs["unlimited"][:2] == runs["out of time"][:2] == (50, 10)
     assert runs["out of time"][2] < runs["unlimited"][2] / 5, runs
+
+
+def test_a_planner_within_the_budget_leaves_room_for_its_climbs(downtown):
+    """Three views each side of the centre tower, which no leg under its top can pass: the
+    tour needs a climb over it (two more photos). A planner that plans within max_images = 6
+    gives up two views instead of failing with 8 images."""
+    from recon_core.geometry.camera import ViewSet
+    from recon_core.planning.pipeline import PlannerEntry
+
+    positions = np.array([[x, y, 30.0] for y in (-18.0, 18.0) for x in (-6.0, 0.0, 6.0)])
+    views = ViewSet(positions, np.stack([look_at(p, [p[0], 0.0, 20.0]) for p in positions]), CAMERA)
+    PLANNERS["fixed_views"] = PlannerEntry("fixed_views", "these six views", lambda *_: views,
+                                           fits_budget=True)
+    try:
+        request = PlanRequest(camera=CAMERA, planner="fixed_views", constraints=FlightConstraints(
+            min_altitude=5.0, max_altitude=100.0, min_distance_to_proxy=5.0, max_images=6),
+            home=np.array([0.0, -70.0, 1.0]), tour=TourConfig(time_limit_s=0.2))
+        result = plan_acquisition(downtown, request)
+    finally:
+        del PLANNERS["fixed_views"]
+    assert result.climb_views == 2 and len(result.views) == 6
+    assert validate_mission(result.views, MissionLimits(request.constraints),
+                            SafetyChecker(downtown.mesh)) == []

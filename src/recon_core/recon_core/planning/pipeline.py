@@ -221,7 +221,8 @@ class PlanResult:
 SAFETY_CHUNK = 1024
 """Viewpoints safety-checked between two cancel checks (~0.1 s of work)."""
 FLIGHT_TIME_ROUNDS = 6
-"""Times a plan over the flight time is trimmed and toured again before giving up."""
+"""Times a plan over the flight time, or over the image budget with its climbs, is trimmed
+and toured again before giving up."""
 
 
 def _check_safety(safety: SafetyChecker, positions: np.ndarray, constraints: FlightConstraints,
@@ -424,13 +425,18 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
     ordered, climbs, unreachable = reachable_tour(views, context, request, progress)
     path, length, flight_time = _flight_time(ordered, request)
     for _ in range(FLIGHT_TIME_ROUNDS):
-        if not constraints.max_flight_time_s or flight_time <= constraints.max_flight_time_s:
+        # The climbs over buildings are photos too, and the tour is what takes the time: a
+        # planner that plans within the budget gives up views until the toured plan fits.
+        over_images = bool(constraints.max_images) and len(ordered) > images_left
+        over_time = bool(constraints.max_flight_time_s) and flight_time > constraints.max_flight_time_s
+        if not (over_images or over_time) or not entry.fits_budget or len(views) <= 1:
             break
-        if not entry.fits_budget or len(views) <= 1:
-            break
-        keep = max(1, min(len(views) - 1, int(len(views) * 0.95 * constraints.max_flight_time_s
-                                             / flight_time)))
-        views = _trim(views, keep, context, request, progress)
+        keep = len(views) - 1
+        if over_images:
+            keep = min(keep, len(views) - (len(ordered) - images_left))
+        if over_time:
+            keep = min(keep, int(len(views) * 0.95 * constraints.max_flight_time_s / flight_time))
+        views = _trim(views, max(1, keep), context, request, progress)
         ordered, climbs, unreachable = reachable_tour(views, context, request, progress)
         path, length, flight_time = _flight_time(ordered, request)
     if constraints.max_flight_time_s and flight_time > constraints.max_flight_time_s:
