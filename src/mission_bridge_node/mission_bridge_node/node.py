@@ -364,11 +364,11 @@ class MissionBridgeNode(LifecycleNode):
         finally:
             self.busy = False
 
-    def _fail(self, goal_handle, code: int, message: str, photos_taken: int = 0, **fields):
-        """Abort the goal; ``fields``: more of the Result (a flight's re-plans, views flown)."""
+    def _fail(self, goal_handle, code: int, message: str):
+        """Abort a goal before its flight."""
         self.get_logger().error(message)
         goal_handle.abort()
-        return Result(error_code=code, message=message, photos_taken=photos_taken, **fields)
+        return Result(error_code=code, message=message)
 
     def _run_mission(self, goal_handle):
         started = time.monotonic()
@@ -381,6 +381,7 @@ class MissionBridgeNode(LifecycleNode):
             return self._fail(goal_handle, Result.INVALID_REQUEST,
                               f"first_viewpoint {first} is past the last of {len(views)} viewpoints")
         planned = len(views)
+        earlier = views.subset(np.arange(first))  # taken by an earlier sortie
         views = views.subset(np.arange(first, planned))  # a resumed sortie flies the rest
         if self.origin is None:
             return self._fail(goal_handle, Result.VALIDATION_FAILED,
@@ -432,7 +433,6 @@ class MissionBridgeNode(LifecycleNode):
             client.start()
         except MavlinkClientError as error:
             return self._fail(goal_handle, Result.START_FAILED, f"start failed: {error}")
-        earlier = viewpoints_from_msg(goal_handle.request.viewpoints).subset(np.arange(first))
         return self._monitor(goal_handle, client, _Segment(views, items, True, 0), started, first,
                              planned, limits, earlier)
 
@@ -495,11 +495,18 @@ class MissionBridgeNode(LifecycleNode):
         def flown(done: int) -> ViewSet:
             return _joined(flown_segments + [segment.views.subset(np.arange(done))], segment.views.camera)
 
-        def fail(code: int, message: str):
-            result = self._fail(goal_handle, code, message, photos_taken, replans=stats.replans,
-                                replans_kept_old=stats.kept_old, replan_hold_s=stats.hold_s)
-            fill_viewpoints(result.flown_viewpoints, flown(in_segment))
+        def answer(code: int, message: str, photos: int, done: int, **fields):
+            """The Result with this flight's re-plans and its ``done`` views of the segment."""
+            result = Result(error_code=code, message=message, photos_taken=photos,
+                            replans=stats.replans, replans_kept_old=stats.kept_old,
+                            replan_hold_s=stats.hold_s, **fields)
+            fill_viewpoints(result.flown_viewpoints, flown(done))
             return result
+
+        def fail(code: int, message: str):
+            self.get_logger().error(message)
+            goal_handle.abort()
+            return answer(code, message, photos_taken, in_segment)
 
         while True:
             num_views = segment.photos_before + len(segment.views)
@@ -507,12 +514,8 @@ class MissionBridgeNode(LifecycleNode):
                 held = client.hold()
                 goal_handle.canceled()
                 state = "vehicle holding position" if held else "the vehicle did not confirm HOLD"
-                result = Result(error_code=Result.CANCELED,
-                                message=f"mission canceled by the client; {state}",
-                                photos_taken=photos_taken, replans=stats.replans,
-                                replans_kept_old=stats.kept_old, replan_hold_s=stats.hold_s)
-                fill_viewpoints(result.flown_viewpoints, flown(in_segment))
-                return result
+                return answer(Result.CANCELED, f"mission canceled by the client; {state}",
+                              photos_taken, in_segment)
             if time.monotonic() > deadline:
                 return fail(Result.INTERNAL_ERROR, f"mission not finished within {self.mission_timeout_s} s")
             if not client.is_connected():
@@ -574,11 +577,8 @@ class MissionBridgeNode(LifecycleNode):
                 goal_handle.succeed()
                 elapsed = time.monotonic() - started
                 self.get_logger().info(f"mission finished: {num_views} photos in {elapsed:.0f} s")
-                result = Result(error_code=Result.OK, message="mission finished; vehicle landed",
-                                photos_taken=num_views, flight_time_s=elapsed, replans=stats.replans,
-                                replans_kept_old=stats.kept_old, replan_hold_s=stats.hold_s)
-                fill_viewpoints(result.flown_viewpoints, flown(len(segment.views)))
-                return result
+                return answer(Result.OK, "mission finished; vehicle landed", num_views,
+                              len(segment.views), flight_time_s=elapsed)
             if (replan_every and not finished and armed and photos_taken >= next_replan
                     and len(segment.views) - in_segment >= MIN_PHOTOS_TO_REPLAN):
                 next_replan = photos_taken + replan_every
