@@ -247,6 +247,42 @@ def test_a_planner_evaluates_learned_images_incrementally(tmp_path, preflight):
     assert np.abs(evaluator.values - spatial.values).max() > 0.01  # the images count
 
 
+def test_photos_appended_to_the_preflight_get_maps_of_their_own_only(tmp_path, preflight):
+    """A re-plan joins in-flight photos to the pre-flight images: the predictor (shared by the
+    re-plan's context) computes feature maps for the new photos alone, and predicts what a
+    fresh predictor does on the joined set."""
+    import dataclasses
+
+    from recon_core.planning.pipeline import PlanningContext
+
+    scene, views, images, _, samples = preflight
+    weights = tmp_path / "learned_images.pt"
+    _write_image_weights(weights)
+    first = ib.PreflightImages(views.subset(np.arange(len(views) - 3)), images[:-3])
+    joined = ib.PreflightImages(views, images[:-3] + [image.copy() for image in images[-3:]])
+    context = PlanningContext(scene.mesh, samples, preflight=first,
+                              options=PredictorOptions(image_weights=str(weights)))
+    flight = views.subset(np.arange(0, len(views), 2))
+    visibility = compute_visibility(samples.positions, samples.normals, flight, context.caster)
+
+    def predict(ctx):
+        return ctx.predictor("learned_images").predict(samples.positions, samples.normals, flight,
+                                                      visibility)
+
+    predict(context)
+    mapped = []
+    model = context.loaded["learned_images"].model
+    hook = model.features.register_forward_hook(lambda _m, inputs, _o: mapped.append(len(inputs[0])))
+    replanning = dataclasses.replace(context, preflight=joined)
+    values = predict(replanning)
+    hook.remove()
+    assert sum(mapped) == 3  # the three appended photos, not the whole set again
+    fresh = PlanningContext(scene.mesh, samples, context.safety, preflight=joined,
+                            options=PredictorOptions(image_weights=str(weights)))
+    np.testing.assert_allclose(values, predict(fresh), atol=1e-5)
+    assert np.abs(values - predict(context)).max() > 1e-4  # the photos changed the prediction
+
+
 def test_image_configs_merge_nested_fields_and_name_unknown_ones(tmp_path):
     from recon_core.learning.config import load_config
 

@@ -131,6 +131,7 @@ class ViewPlannerNode(Node):
         self.geofence = polygon_from_flat(p("geofence", [0.0]).value)
         self.proxy_wait_s = p("proxy_wait_s", 60.0).value
         self.predictor_options = PredictorOptions(image_weights=p("image_weights", "").value)
+        self.loaded_predictors = {}  # shared by every context: the weights are read once
         self.preflight, self.preflight_watcher = None, None
         preflight_dir = p("preflight_dir", "").value
         if preflight_dir:
@@ -190,7 +191,8 @@ class ViewPlannerNode(Node):
 
     def _prediction(self) -> dict:
         """The PlanningContext fields every proxy's context shares."""
-        return {"preflight": self.preflight, "options": self.predictor_options}
+        return {"preflight": self.preflight, "options": self.predictor_options,
+                "loaded": self.loaded_predictors}
 
     def _on_proxy(self, msg: ProxyMesh):
         self.proxy_arriving.set()
@@ -423,8 +425,7 @@ class ViewPlannerNode(Node):
                     time.sleep(0.1)
             preflight, joined = self.inflight.join(context.preflight)
             if joined:  # a context of its own: the predictors bind the images they are given
-                context = PlanningContext(context.mesh, context.samples, context.safety,
-                                          preflight=preflight, options=context.options)
+                context = dataclasses.replace(context, preflight=preflight)
             progress = Progress(report, canceled)
             before = score_views(context, request, request.initial, progress)
             plan = plan_acquisition(context, request, progress)

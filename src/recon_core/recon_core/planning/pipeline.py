@@ -78,7 +78,9 @@ class PlanningContext:
     (`learned_images`); None = those predictors are refused."""
     options: PredictorOptions = field(default_factory=PredictorOptions)
     """How the learned predictors run (weights files, device, batch size)."""
-    _predictors: dict[str, Predictor] = field(default_factory=dict, repr=False)
+    loaded: dict[str, Predictor] = field(default_factory=dict, repr=False)
+    """The predictors made so far, by name. Contexts given the same dict share them, so a new
+    proxy or a re-plan's in-flight photos do not read the weights again."""
 
     def __post_init__(self):
         if self.safety is None and len(self.mesh.faces):  # an empty proxy is refused on use
@@ -92,12 +94,12 @@ class PlanningContext:
         if name not in PREDICTORS:
             raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
                                 f"unknown predictor {name!r}; available: {sorted(PREDICTORS)}")
-        if name not in self._predictors:
+        if name not in self.loaded:
             try:
-                self._predictors[name] = make_predictor(name, self.options)
+                self.loaded[name] = make_predictor(name, self.options)
             except PredictionError as error:
                 raise PlanningError(PlanningErrorCode.PREDICTOR_FAILED, error.message) from None
-        predictor = self._predictors[name]
+        predictor = self.loaded[name]
         if getattr(predictor, "uses_preflight", False) and self.preflight is None:
             raise PlanningError(PlanningErrorCode.PREDICTOR_FAILED,
                                 f"{name} needs pre-flight images, and this planner holds none "

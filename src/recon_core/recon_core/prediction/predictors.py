@@ -151,7 +151,9 @@ class LearnedPredictor:
 @register_predictor("learned_images", "the paper's network with its image branch: completeness "
                                       "refined by the pre-flight images the server holds")
 class LearnedImagesPredictor:
-    """Completeness only, fp32; the pre-flight images' feature maps are computed once per set."""
+    """Completeness only, fp32. Each pre-flight image's feature map is computed once: a new
+    set that starts with the images of the last one (in-flight photos appended to the
+    pre-flight, as a re-plan joins them) computes maps for the appended images only."""
 
     uses_preflight = True
     """The engine passes its pre-flight images and proxy caster to predict()."""
@@ -176,7 +178,7 @@ class LearnedImagesPredictor:
             torch.set_num_threads(options.threads)
         self.batch_size = max(1, options.batch_size)
         self._image_branch = image_branch
-        self._bound, self._maps, self._tokens = (None, None), None, None
+        self._bound, self._mapped, self._maps, self._tokens = (None, None), [], None, None
         self._lock = threading.Lock()  # one caller at a time: the maps and token cache are shared
 
     def predict(self, points, normals, views, visibility, preflight=None, caster=None):
@@ -186,13 +188,27 @@ class LearnedImagesPredictor:
                                   "(recon_predictor and view_planner: preflight_dir)")
         with self._lock:
             if self._bound[0] is not preflight or self._bound[1] is not caster:  # new images or proxy
-                self._maps = self._image_branch.feature_maps(self.model.features, preflight.images)
-                self._tokens = self._image_branch.TokenCache()
+                self._maps = self._feature_maps(preflight.images)
+                self._tokens = self._image_branch.TokenCache()  # a point's tokens depend on the set
                 self._bound = (preflight, caster)
             return self._image_branch.predict_with_images(
                 self.model, np.asarray(points, np.float64), np.asarray(normals, np.float64), views,
                 visibility, preflight.views, self._maps, caster, self.batch_size, self.device,
                 self._tokens)
+
+    def _feature_maps(self, images):
+        """Maps of ``images``, reusing those of the run of the same image objects that the
+        last set started with."""
+        import torch
+
+        kept = 0
+        while kept < min(len(images), len(self._mapped)) and images[kept] is self._mapped[kept]:
+            kept += 1
+        self._mapped = list(images)
+        if kept and kept == len(images):
+            return self._maps[:kept]
+        fresh = self._image_branch.feature_maps(self.model.features, images[kept:])
+        return torch.cat([self._maps[:kept], fresh]) if kept else fresh
 
 
 class PreflightBound:
