@@ -1,6 +1,8 @@
 """Benchmarks of the geometry core; writes bench/results.json (quoted in the README).
 
     make bench            # or: .venv/bin/python bench/run_bench.py
+    .venv/bin/python bench/run_bench.py planners    # only the visibility and planner sections
+    .venv/bin/python bench/run_bench.py learned     # only the learned predictor and the service
 
 Scene: the bundled Den Haag model cropped to a 300 m block. Views: a nadir + 4-oblique grid.
 """
@@ -15,6 +17,7 @@ from pathlib import Path
 
 import bench_learned
 import bench_planners
+import bench_service
 import numpy as np
 
 from recon_core.data import DEN_HAAG
@@ -197,7 +200,10 @@ def main() -> None:
     # 6. Learned predictor throughput (fp32, bf16) beside matmul and smith, same run.
     bench_learned.run(results)
 
-    # 7. Planners: wall time per block size, incremental vs from-scratch evaluations.
+    # 7. The prediction service's round trip against the same prediction in-process.
+    bench_service.run(results)
+
+    # 8. Planners: wall time per block size, incremental vs from-scratch evaluations.
     bench_planners.run(results)
 
     out = REPO / "bench" / "results.json"
@@ -225,7 +231,23 @@ def only_planners() -> None:
     print(f"wrote the visibility and planners sections of {out}")
 
 
+def only_learned() -> None:
+    """``run_bench.py learned``: rerun the learned predictor and service sections alone and
+    update them in results.json, keeping the other sections."""
+    out = REPO / "bench" / "results.json"
+    results = json.loads(out.read_text()) if out.exists() else {}
+    results["learned_machine"] = machine()
+    bench_learned.run(results)
+    bench_service.run(results)
+    out.write_text(json.dumps(results, indent=2))
+    print(json.dumps({k: results[k] for k in ("learned_predictor", "prediction_service")}, indent=2))
+    print(f"wrote the learned predictor and service sections of {out}")
+
+
 if __name__ == "__main__":
     import sys
 
-    only_planners() if sys.argv[1:] == ["planners"] else main()
+    sections = {"planners": only_planners, "learned": only_learned}
+    if sys.argv[1:] and sys.argv[1] not in sections:
+        sys.exit(f"usage: run_bench.py [{' | '.join(sections)}]")
+    sections[sys.argv[1]]() if sys.argv[1:] else main()
