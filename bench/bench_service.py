@@ -17,6 +17,7 @@ from functools import partial
 from pathlib import Path
 
 import numpy as np
+from timing import best_of
 
 from recon_core.data import DEN_HAAG
 from recon_core.geometry.camera import CameraModel, ViewSet
@@ -41,15 +42,6 @@ def _views(rng: np.random.Generator) -> ViewSet:
     return ViewSet(np.array(positions)[keep], np.array(rotations)[keep], CAMERA)
 
 
-def _best(fn, repeats: int = 3) -> float:
-    times = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - started)
-    return min(times)
-
-
 def _compare(call, predict) -> dict:
     """``call()`` (the service: values and its compute time) against ``predict()`` (in-process)."""
     deadline = time.monotonic() + 60.0  # the proxy loads after the service is up
@@ -62,8 +54,8 @@ def _compare(call, predict) -> dict:
                 raise
             time.sleep(1.0)
     server_times = []
-    round_trip = _best(lambda: server_times.append(call()[1]))
-    in_process = _best(predict)
+    round_trip = best_of(lambda: server_times.append(call()[1]))
+    in_process = best_of(predict)
     return {"round_trip_s": round_trip, "in_process_s": in_process,
             "server_compute_s": min(server_times), "overhead_s": round_trip - min(server_times),
             "max_abs_difference": float(np.abs(served - predict().values.astype(np.float32)).max())}

@@ -19,6 +19,7 @@ import bench_learned
 import bench_planners
 import bench_service
 import numpy as np
+from timing import best_of
 
 from recon_core.data import DEN_HAAG
 from recon_core.flight.mavlink_client import MissionClient, free_udp_port
@@ -45,15 +46,6 @@ def grid_views(spacing: float, altitude: float, extent: float, camera: CameraMod
                 positions.append([x, y, altitude])
                 rotations.append(gimbal_to_optical(heading, pitch))
     return ViewSet(np.array(positions), np.array(rotations), camera)
-
-
-def best_of(fn, repeats: int = 3) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def machine() -> dict:
