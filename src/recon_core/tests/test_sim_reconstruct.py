@@ -27,6 +27,7 @@ from recon_core.photogrammetry.reconstruct import (
     select_pairs,
     similarity_from_points,
     stereo_pair,
+    tie_point_height_range,
 )
 from recon_core.sim import scenes
 from recon_core.sim.render import POSE_NOISE_PRESETS, SKY, Renderer, perturb_poses
@@ -234,6 +235,23 @@ def test_dense_depth_of_a_fronto_parallel_plane_is_unbiased(baseline):
     assert abs(np.mean(locked)) > 0.04  # the locking this test exists to catch
     assert abs(np.mean(refined)) < 0.01 and abs(np.median(refined)) < 0.01
     assert np.median(np.abs(refined)) < 0.03
+
+
+def test_two_view_strays_do_not_set_the_dense_height_range():
+    # Ground tie points, a few roof points 15 m up, and two-view strays far below the ground
+    # (as near-parallel rays triangulate them on Den Haag flights).
+    rng = np.random.default_rng(0)
+    ground = np.c_[rng.uniform(-50, 50, (2000, 2)), rng.uniform(0.0, 0.5, 2000)]
+    roofs = np.c_[rng.uniform(-50, 50, (6, 2)), np.full(6, 15.0)]
+    strays = np.c_[rng.uniform(-50, 50, (8, 2)), rng.uniform(-500, -60, 8)]
+    points = np.concatenate([ground, roofs, strays])
+    track = np.concatenate([rng.integers(2, 7, 2000), np.full(6, 3), np.full(8, 2)])
+    low, high = tie_point_height_range(points, 3, track, min_track=3)
+    assert 0.0 <= low < 0.5 and high == 15.0  # the roofs still count, the strays do not
+    assert tie_point_height_range(points, 3)[0] < -60  # what every point alone gives
+    few = np.full(len(points), 2)
+    few[:5] = 3  # fewer long tracks than 2 x rank: every point counts again
+    assert tie_point_height_range(points, 3, few, min_track=3) == tie_point_height_range(points, 3)
 
 
 def test_fusion_keeps_points_two_pairs_agree_on():

@@ -174,6 +174,12 @@ class ReconstructionConfig:
     """Without given heights, the scene's height range runs from the n-th lowest to the n-th
     highest tie point of the flight (a stray point or two cannot stretch it).
     Percentiles do not work: roofs held 12 of a pre-flight's 6,686 tie points."""
+    scene_height_min_track: int = 3
+    """Only tie points seen in at least this many images set that range (all of them when
+    fewer than 2 x scene_height_rank are). Two-view points from near-parallel rays land far
+    off the scene: on a 100 m Den Haag block, 8-14 per flight lay 30-500 m below the
+    ground, all with a track of 2. They put the range's low end 60-280 m down, and the
+    widened search then missed the surface in most pairs (dense points 0.7 M, not 6.5 M)."""
     max_num_disparities: int = 256
     """Upper bound of the disparity search range (time and memory of SGBM)."""
     sky_min_brightness: float = 150.0
@@ -679,7 +685,8 @@ def reconstruct(images: list[Path], recorded: ViewSet, workdir: Path,
     if config.dense and registered.sum() >= 2:
         bar.set_postfix_str("dense")
         if height_range is None:
-            height_range = tie_point_height_range(sparse, config.scene_height_rank)
+            height_range = tie_point_height_range(sparse, config.scene_height_rank, track,
+                                                  config.scene_height_min_track)
         stats["dense_height_range_m"] = height_range
         with timer("dense"):
             dense, dense_stats = _dense(images, model, index_of_id, refined, registered_ids, config,
@@ -693,11 +700,17 @@ def reconstruct(images: list[Path], recorded: ViewSet, workdir: Path,
     return Reconstruction(sparse, track, error, dense, refined, registered, timer.seconds, stats)
 
 
-def tie_point_height_range(points: np.ndarray, rank: int) -> tuple[float, float] | None:
-    """(n-th lowest, n-th highest) height of the tie points; None with fewer than 2 * rank.
-    All tie points count, not only those in the dense extent, so cropping the dense cloud
-    does not change what each pair searches."""
+def tie_point_height_range(points: np.ndarray, rank: int, track: np.ndarray | None = None,
+                           min_track: int = 1) -> tuple[float, float] | None:
+    """(n-th lowest, n-th highest) height of the tie points seen in ``min_track`` images or
+    more (``track``: each point's track length; all points when fewer than 2 * rank are);
+    None with fewer than 2 * rank points. All tie points count, not only those in the dense
+    extent, so cropping the dense cloud does not change what each pair searches."""
     points = np.asarray(points, float).reshape(-1, 3)
+    if track is not None:
+        long_tracks = points[np.asarray(track) >= min_track]
+        if len(long_tracks) >= 2 * rank:
+            points = long_tracks
     if len(points) < 2 * rank:
         return None
     z = np.sort(points[:, 2])
