@@ -335,6 +335,13 @@ def test_a_flight_aligned_by_an_older_version_is_labelled_again(tmp_path):
     assert again["sha256"] == entry["sha256"]
 
 
+def test_a_dataset_of_another_format_is_not_finished_with_this_chain(tmp_path):
+    (tmp_path / "manifest.json").write_text(json.dumps({"format_version": dataset.FORMAT_VERSION - 1}))
+    with pytest.raises(ValueError, match=f"format {dataset.FORMAT_VERSION - 1} dataset"):
+        dataset.generate(dataset.PRESETS["tiny"](), tmp_path)
+    assert not (tmp_path / "scenes").exists()  # refused before anything was made
+
+
 def test_the_image_branch_trains_on_the_dataset_and_fills_the_eval_column(tiny, tmp_path):
     from recon_core.learning.config import PRESETS as TRAIN_PRESETS
     from recon_core.learning.evaluate import evaluate_predictor

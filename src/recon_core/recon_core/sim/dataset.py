@@ -73,9 +73,11 @@ from recon_core.sim.seeds import stream
 from recon_core.sim.trajectories import TrajectorySpec, make_trajectory
 
 log = logging.getLogger("recon.sim")
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 """2: clouds aligned to the truth before evaluation, true depth per image, pre-flight images
-and poses in every sample file, per-scene splits, thresholds from the resolution."""
+and poses in every sample file, per-scene splits, thresholds from the resolution.
+3: reconstructions whose dense search range ignores two-view tie points
+(ReconstructionConfig.scene_height_min_track); the labels and Inter proxies change with it."""
 
 
 @dataclass
@@ -630,8 +632,16 @@ def describe(config: SimConfig, workers: int = 1) -> str:
 
 
 def generate(config: SimConfig, out: Path, workers: int = 1, ray_address: str | None = None) -> dict:
-    """Make (or finish) the dataset in ``out``; returns the manifest."""
+    """Make (or finish) the dataset in ``out``; returns the manifest. A dataset of another
+    format is not finished with this code's (its flights would mix two chains): ValueError."""
     out = Path(out)
+    manifest_path = out / "manifest.json"
+    if manifest_path.exists():
+        found = json.loads(manifest_path.read_text()).get("format_version")
+        if found != FORMAT_VERSION:
+            raise ValueError(f"{out} holds a format {found} dataset; this code makes format "
+                             f"{FORMAT_VERSION} (sim/dataset.py, FORMAT_VERSION): generate it "
+                             "into a new folder")
     (out / "logs").mkdir(parents=True, exist_ok=True)
     handler = logging.FileHandler(out / "logs" / "generate.log")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
