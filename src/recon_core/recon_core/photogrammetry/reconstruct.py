@@ -179,7 +179,8 @@ class ReconstructionConfig:
     fewer than 2 x scene_height_rank are). Two-view points from near-parallel rays land far
     off the scene: on a 100 m Den Haag block, 8-14 per flight lay 30-500 m below the
     ground, all with a track of 2. They put the range's low end 60-280 m down, and the
-    widened search then missed the surface in most pairs (dense points 0.7 M, not 6.5 M)."""
+    widened search then missed the surface in many pairs (one flight: 0.73 M dense points,
+    8.0 M with this rule; README, "Format 3")."""
     max_num_disparities: int = 256
     """Upper bound of the disparity search range (time and memory of SGBM)."""
     sky_min_brightness: float = 150.0
