@@ -46,10 +46,7 @@ def _request(views_per_point: int, rng: np.random.Generator):
     """POINTS points on the ground, each seen by the same ``views_per_point`` oblique views."""
     points = np.c_[rng.uniform(-20, 20, (POINTS, 2)), np.zeros(POINTS)]
     normals = np.tile([0.0, 0.0, 1.0], (POINTS, 1))
-    angles = np.linspace(0, 2 * np.pi, views_per_point, endpoint=False)
-    positions = np.c_[60 * np.cos(angles), 60 * np.sin(angles), np.full(views_per_point, 50.0)]
-    views = ViewSet(positions, np.stack([look_at(p, [0.0, 0.0, 0.0]) for p in positions]),
-                    CameraModel.from_hfov(800, 600, 70.0))
+    views = _ring(views_per_point, 60.0, 50.0, CameraModel.from_hfov(800, 600, 70.0))
     indptr = np.arange(POINTS + 1, dtype=np.int64) * views_per_point
     visibility = Visibility(indptr, np.tile(np.arange(views_per_point, dtype=np.int32), POINTS),
                             views_per_point)

@@ -17,11 +17,10 @@ from functools import partial
 from pathlib import Path
 
 import numpy as np
-from timing import best_of
+from common import best_of, grid_views
 
 from recon_core.data import DEN_HAAG
 from recon_core.geometry.camera import CameraModel, ViewSet
-from recon_core.geometry.frames import gimbal_to_optical
 from recon_core.geometry.meshes import load_scene
 from recon_core.geometry.sampling import sample_surface
 from recon_core.prediction.predictors import PredictionEngine
@@ -32,14 +31,8 @@ CAMERA = CameraModel.from_hfov(800, 600, 70.0)
 
 def _views(rng: np.random.Generator) -> ViewSet:
     """VIEWS of a nadir + 4-oblique grid at 60 m over the block, picked at random."""
-    positions, rotations = [], []
-    for x in np.arange(-90.0, 91.0, 30.0):
-        for y in np.arange(-90.0, 91.0, 30.0):
-            for heading, pitch in ((0, -90), (0, -45), (90, -45), (180, -45), (270, -45)):
-                positions.append([x, y, 60.0])
-                rotations.append(gimbal_to_optical(heading, pitch))
-    keep = rng.choice(len(positions), VIEWS, replace=False)
-    return ViewSet(np.array(positions)[keep], np.array(rotations)[keep], CAMERA)
+    views = grid_views(30.0, 60.0, 90.0, CAMERA)
+    return views.subset(rng.choice(len(views), VIEWS, replace=False))
 
 
 def _compare(call, predict) -> dict:

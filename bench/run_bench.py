@@ -19,14 +19,13 @@ import bench_learned
 import bench_planners
 import bench_service
 import numpy as np
-from timing import best_of
+from common import best_of, grid_views
 
 from recon_core.data import DEN_HAAG
 from recon_core.flight.mavlink_client import MissionClient, free_udp_port
 from recon_core.flight.mission import viewpoints_to_waypoints, waypoints_to_raw_items
 from recon_core.flight.vehicle_sim import SimulatedVehicle
-from recon_core.geometry.camera import CameraModel, ViewSet
-from recon_core.geometry.frames import gimbal_to_optical
+from recon_core.geometry.camera import CameraModel
 from recon_core.geometry.meshes import load_scene
 from recon_core.geometry.sampling import sample_surface
 from recon_core.geometry.visibility import RayCaster, VisibilityConfig, candidate_pairs, compute_visibility
@@ -35,17 +34,6 @@ from recon_core.planning.oblique import ObliqueGridConfig
 from recon_core.prediction.heuristics import smith_reconstructability
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def grid_views(spacing: float, altitude: float, extent: float, camera: CameraModel) -> ViewSet:
-    positions, rotations = [], []
-    coords = np.arange(-extent, extent + 1e-6, spacing)
-    for x in coords:
-        for y in coords:
-            for heading, pitch in ((0, -90), (0, -45), (90, -45), (180, -45), (270, -45)):
-                positions.append([x, y, altitude])
-                rotations.append(gimbal_to_optical(heading, pitch))
-    return ViewSet(np.array(positions), np.array(rotations), camera)
 
 
 def machine() -> dict:
