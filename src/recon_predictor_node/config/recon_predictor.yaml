@@ -19,12 +19,13 @@
     # Predictor for requests that name none; "" = learned once trained weights ship, else smith.
     default_predictor: ""
     # Learned predictor: weights file ("" = the shipped model), torch device (cpu, cuda, auto),
-    # points per chunk, torch threads (0 = default), fp32 or bf16, and which output to serve.
+    # points per chunk, torch threads (0 = default), fp32, bf16 or auto (bf16 on a GPU or an AMX
+    # CPU), and which output to serve.
     weights: ""
     device: auto
     batch_size: 2048
     threads: 0
-    precision: fp32
+    precision: auto
     target: completeness
     # Image branch (use_images requests, or predictor learned_images): its weights file ("" =
     # the shipped learned_images.pt) and the pre-flight folder it reads at start-up and again

@@ -34,6 +34,7 @@ from recon_core.prediction.learned import (
     TARGETS,
     SpatialNet,
     TargetScale,
+    bf16_is_fast,
     resolve_device,
     save_weights,
 )
@@ -138,17 +139,10 @@ def _rotate_yaw(features: torch.Tensor, generator: torch.Generator) -> torch.Ten
 
 def _use_bf16(config: TrainConfig, device: str) -> bool:
     if config.precision == "auto":
-        return device.startswith("cuda") or "amx_bf16" in _cpu_flags()
+        return bf16_is_fast(device)
     if config.precision not in ("bf16", "fp32"):
         raise ValueError(f"precision must be auto, bf16 or fp32, got {config.precision!r}")
     return config.precision == "bf16"
-
-
-def _cpu_flags() -> str:
-    try:
-        return Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return ""
 
 
 def predict_table(net: SpatialNet, table: PointTable, device: str, bf16: bool,

@@ -174,15 +174,20 @@ class SpatialNet(nn.Module):
 def view_slots(indptr: np.ndarray | torch.Tensor, max_views: int):
     """Per point of a CSR chunk: (B, K) indices into its pair rows and the (B, K) valid mask,
     K = min(largest count, max_views), at least 1. Points with more views keep an evenly strided subset."""
-    lib = torch if isinstance(indptr, torch.Tensor) else np
-    counts = indptr[1:] - indptr[:-1]
+    return view_slots_of(indptr[:-1], indptr[1:] - indptr[:-1], max_views)
+
+
+def view_slots_of(starts: np.ndarray | torch.Tensor, counts: np.ndarray | torch.Tensor, max_views: int):
+    """:func:`view_slots` for points whose pair rows are ``starts[i]`` ... ``starts[i] + counts[i]``
+    (any subset of a CSR's points, in any order)."""
+    lib = torch if isinstance(counts, torch.Tensor) else np
     kept = lib.minimum(counts, lib.full_like(counts, max_views))
     slots = max(1, int(kept.max()) if len(kept) else 1)  # one (masked) slot when none sees it
     j = lib.arange(slots)[None, :]
     if lib is torch:
-        j = j.to(indptr.device)
+        j = j.to(counts.device)
     valid = j < kept[:, None]
-    source = indptr[:-1, None] + (j * counts[:, None]) // lib.maximum(kept, lib.ones_like(kept))[:, None]
+    source = starts[:, None] + (j * counts[:, None]) // lib.maximum(kept, lib.ones_like(kept))[:, None]
     return lib.where(valid, source, lib.zeros_like(source)), valid
 
 
@@ -267,28 +272,50 @@ def resolve_device(device: str) -> str:
     return device
 
 
+def bf16_is_fast(device: str) -> bool:
+    """bf16 pays on a GPU and on CPUs with AMX (Intel Sapphire Rapids and later); elsewhere the
+    CPU emulates it and fp32 is faster."""
+    if device.startswith("cuda"):
+        return True
+    try:
+        return "amx_bf16" in Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+
+
+def resolve_precision(precision: str, device: str) -> str:
+    """'auto' -> "bf16" where :func:`bf16_is_fast`, else "fp32"; others unchanged."""
+    if precision == "auto":
+        return "bf16" if bf16_is_fast(device) else "fp32"
+    return precision
+
+
 def predict_points(net: SpatialNet, points: np.ndarray, normals: np.ndarray, views: ViewSet,
                    visibility: Visibility, batch_size: int, device: str,
                    with_tokens: bool = False):
     """Normalised outputs (N, targets), ``batch_size`` points at a time: features exist only
     for one chunk's kept view slots, so memory is bounded whatever the request size.
+    Chunks take the points in order of their view count, so a chunk pads to counts like its
+    own (in request order a planner's chunks padded 1.6x the real slots, 2.5x the attention).
     ``with_tokens``: also the (N, width) token embeddings (the image branch's queries)."""
     outputs = np.zeros((visibility.num_points, len(TARGETS)), dtype=np.float32)
     tokens = np.zeros((visibility.num_points, net.config.width), dtype=np.float32) if with_tokens else None
-    indptr = visibility.indptr
+    starts = visibility.indptr[:-1]
+    counts = np.diff(visibility.indptr)
+    by_count = np.argsort(counts, kind="stable")
     for start in range(0, visibility.num_points, batch_size):
-        stop = min(start + batch_size, visibility.num_points)
-        index, valid = view_slots(indptr[start:stop + 1], net.config.max_views)
+        chunk = by_count[start:start + batch_size]
+        index, valid = view_slots_of(starts[chunk], counts[chunk], net.config.max_views)
         rows = index[valid]
-        pair_points = np.repeat(np.arange(start, stop), valid.sum(axis=1))
+        pair_points = np.repeat(chunk, valid.sum(axis=1))
         features = np.zeros(index.shape + (net.config.num_features,), dtype=np.float32)
         features[valid] = point_view_features(points, normals, views, pair_points,
                                               visibility.view_index[rows])
         with torch.inference_mode():
             token = net.embed(torch.from_numpy(features).to(device), torch.from_numpy(valid).to(device))
-            outputs[start:stop] = net.head(token).float().cpu().numpy()
+            outputs[chunk] = net.head(token).float().cpu().numpy()
         if with_tokens:
-            tokens[start:stop] = token.float().cpu().numpy()
+            tokens[chunk] = token.float().cpu().numpy()
     return (outputs, tokens) if with_tokens else outputs
 
 

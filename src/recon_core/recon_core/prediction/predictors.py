@@ -45,8 +45,9 @@ class PredictorOptions:
     """Points evaluated per chunk: bounds memory (features + activations) per request."""
     threads: int = 0
     """torch CPU threads; 0 = torch's default."""
-    precision: str = "fp32"
-    """"fp32", or "bf16" weights (about 2x faster on CPUs with AMX)."""
+    precision: str = "auto"
+    """"fp32", "bf16" weights (about 2x faster on CPUs with AMX; Spearman with fp32 >= 0.995,
+    tested), or "auto": bf16 on a GPU or an AMX CPU, else fp32. learned_images runs fp32."""
     target: str = "completeness"
     """Which output `learned` serves: "completeness" (phase 2, aware of proxy error) or
     "accuracy" (phase 1)."""
@@ -124,7 +125,8 @@ class LearnedPredictor:
         try:
             model = learned.load_weights(Path(options.weights or SHIPPED_WEIGHTS),
                                          self.device)
-            self.net = learned.cast_for_precision(model.net, options.precision)
+            self.net = learned.cast_for_precision(
+                model.net, learned.resolve_precision(options.precision, self.device))
         except (learned.LearnedModelError, ValueError) as error:
             raise PredictionError(PredictionErrorCode.MODEL_UNAVAILABLE,
                                   f"learned predictor: {error}") from None
