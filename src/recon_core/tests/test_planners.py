@@ -396,6 +396,52 @@ def test_elimination_out_of_time_meets_the_image_budget_in_one_step(small):
     assert runs["out of time"][2] < runs["unlimited"][2] / 5, runs
 
 
+@pytest.mark.parametrize("predictor, threshold", [("smith", 3.0), ("learned", 0.1)])
+def test_probed_elimination_removes_the_same_views_for_less_work(small, predictor, threshold,
+                                                                 monkeypatch):
+    """The threshold rule's probe (a few weak points predicted first) keeps the removals and
+    their order, and predicts fewer points."""
+    from recon_core.planning import optimise
+
+    rng = np.random.default_rng(3)
+    poses = [random_pose(rng, small) for _ in range(40)]
+    runs = {}
+    for probe in (0, 8):
+        monkeypatch.setattr(optimise, "PROBE_POINTS", probe)
+        evaluator = IncrementalEvaluator(small.samples.positions, small.samples.normals, CAMERA,
+                                         small.caster, make_predictor(predictor))
+        evaluator.add(poses)
+        work = evaluator.points_predicted
+        optimise.eliminate_redundant(evaluator, threshold, 0, lambda: None)
+        runs[probe] = (evaluator.slots, evaluator.values, evaluator.points_predicted - work)
+    assert 0 < len(runs[0][0]) < len(poses)  # some views went, some stayed
+    assert runs[8][0] == runs[0][0]
+    np.testing.assert_array_equal(runs[8][1], runs[0][1])
+    assert runs[8][2] < runs[0][2], runs
+
+
+def test_an_adjustment_scored_on_a_sample_applies_only_what_all_points_gain(small):
+    """Candidate poses scored on a sample of the points: every applied move raises the
+    capped objective over all points, and the search still finds moves."""
+    from recon_core.planning.optimise import AdjustSettings, adjust_view
+
+    rng = np.random.default_rng(5)
+    evaluator = IncrementalEvaluator(small.samples.positions, small.samples.normals, CAMERA,
+                                     small.caster, make_predictor("smith"))
+    slots = evaluator.add([random_pose(rng, small) for _ in range(10)])
+    settings = AdjustSettings(5.0, 15.0, 12, cap=3.0, min_gain=0.01, sample_points=3)
+    assert all(len(evaluator.seen_by(slot)) > 3 for slot in slots)  # the sample is used
+    moved = 0
+    for slot in slots:
+        before = np.minimum(evaluator.values, 3.0).sum()
+        if adjust_view(evaluator, slot, settings, small.safety, FlightConstraints(),
+                       lambda: None) is not None:
+            moved += 1
+            assert np.minimum(evaluator.values, 3.0).sum() > before + 0.01
+        np.testing.assert_allclose(evaluator.values, evaluator.from_scratch(), atol=1e-9)
+    assert moved > 0
+
+
 def test_a_planner_within_the_budget_leaves_room_for_its_climbs(downtown):
     """Three views each side of the centre tower, which no leg under its top can pass: the
     tour needs a climb over it (two more photos). A planner that plans within max_images = 6

@@ -77,6 +77,7 @@ class IncrementalEvaluator:
         self._rotations: list[np.ndarray] = []
         self._seen: list[np.ndarray | None] = []
         self._pairs: tuple[np.ndarray, np.ndarray] | None = None
+        self._views_per_point: np.ndarray | None = None
 
     # --- the views ---------------------------------------------------------------------------
 
@@ -112,6 +113,20 @@ class IncrementalEvaluator:
                                         self.visibility_config, self.grid)
         return np.nonzero(visibility.counts())[0]
 
+    def views_per_point(self) -> np.ndarray:
+        """How many current views see each sample point."""
+        if self._views_per_point is None:
+            self._views_per_point = np.bincount(self.pairs()[0], minlength=len(self.points))
+        return self._views_per_point
+
+    def values_after(self, points: np.ndarray, remove: tuple[int, ...] = (),
+                     add: tuple[Pose, ...] = (), add_seen: tuple[np.ndarray, ...] = ()) -> np.ndarray:
+        """Predicted values of ``points`` (sorted indices) after an edit whose added views see
+        ``add_seen``, changing nothing: a part of what ``try_edit`` predicts, for a search
+        that scores a sample of the affected points."""
+        return self._predict(np.asarray(points, dtype=np.int64), tuple(remove), tuple(add),
+                             tuple(add_seen))
+
     def views_seeing(self, point_mask: np.ndarray) -> np.ndarray:
         """Slots of the views that see at least one point of a boolean point mask."""
         point, slot = self.pairs()
@@ -140,7 +155,7 @@ class IncrementalEvaluator:
             self._seen.append(np.asarray(seen, dtype=np.int64))
             added.append(len(self._seen) - 1)
         self.values[edit.points] = edit.values
-        self._pairs = None
+        self._pairs = self._views_per_point = None
         return added
 
     def add(self, poses: list[Pose]) -> list[int]:
@@ -167,7 +182,7 @@ class IncrementalEvaluator:
         positions, rotations, seen, values = snapshot
         self._positions, self._rotations, self._seen = list(positions), list(rotations), list(seen)
         self.values = values.copy()
-        self._pairs = None
+        self._pairs = self._views_per_point = None
 
     def from_scratch(self) -> np.ndarray:
         """Every point predicted again from a full visibility computation of the current views
@@ -219,7 +234,9 @@ class IncrementalEvaluator:
         pair_point, pair_slot = [point[keep]], [slot[keep]]
         new_slot = len(self._seen)
         for offset, seen in enumerate(added_seen):  # new views get slots past the current ones
-            pair_point.append(np.asarray(seen, dtype=np.int64))
+            seen = np.asarray(seen, dtype=np.int64)
+            seen = seen[mask[seen]]  # values_after may ask for some of the points only
+            pair_point.append(seen)
             pair_slot.append(np.full(len(seen), new_slot + offset, dtype=np.int64))
         pair_point, pair_slot = np.concatenate(pair_point), np.concatenate(pair_slot)
         if len(pair_point) == 0:  # nothing sees them any more

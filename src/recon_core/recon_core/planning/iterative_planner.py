@@ -109,6 +109,11 @@ class IterativeConfig:
     """Initial simplex step in position (m)."""
     adjust_step_deg: float = 15.0
     """Initial simplex step in heading and pitch (degrees)."""
+    adjust_on_drawn: bool = True
+    """Score the adjustment's candidate poses on the iteration's drawn points and their
+    neighbours only, as the paper's iteration acts on its drawn points (section 5.2), checking
+    the best pose on every point it affects before applying it; false scores all affected
+    points. With the learned predictor, scoring all made the adjustment 85 % of a plan's time."""
     time_limit_s: float = 0.0
     """Wall-clock limit (s); no new iteration starts after it. 0 = none."""
     seed: int = 0
@@ -283,7 +288,10 @@ def plan_iterative(context: PlanningContext, request: PlanRequest, config: Itera
                                 progress.check_canceled, slots=movable(evaluator.slots))
         if config.adjust_evaluations:
             alive = set(evaluator.slots)
-            adjust_views(evaluator, [s for s in new_slots if s in alive], settings,
+            drawn = np.zeros(len(evaluator.points), dtype=bool)
+            drawn[neighbour_index[selected].ravel()] = True
+            adjust_views(evaluator, [s for s in new_slots if s in alive],
+                         dataclasses.replace(settings, scored=drawn if config.adjust_on_drawn else None),
                          context.safety, constraints, progress.check_canceled, 1, budget)
         if np.minimum(evaluator.values, target).sum() < np.minimum(before[3], target).sum():
             evaluator.restore(before)  # keep only iterations that bring points nearer the target

@@ -52,15 +52,36 @@ class Budget:
         return time.monotonic() > self.deadline
 
 
-def redundancy(evaluator: IncrementalEvaluator, slot: int, threshold: float) -> float:
+PROBE_POINTS = 64
+"""Points under the threshold that :func:`redundancy` predicts first (see there)."""
+
+
+def redundancy(evaluator: IncrementalEvaluator, slot: int, threshold: float, probe: int = 0) -> float:
     """Zhou-style redundancy of one view: the worst value any point it sees keeps without it,
     where a point already under ``threshold`` counts as threshold minus what it would lose.
     A view may go when its redundancy is at least the threshold: no point it sees drops below
     the threshold and no point already below loses anything. Infinite for a view that sees
-    nothing."""
-    edit = evaluator.try_edit(remove=(slot,))
-    if len(edit.points) == 0:
+    nothing.
+
+    ``probe`` > 0 first predicts only that many of the view's points under the threshold,
+    those the fewest views see (they lose the most): if one of them loses, the view must stay,
+    and that point's value is returned, an upper bound of the redundancy that is already under
+    the threshold. Early in a plan most points are under it and nearly every view stays, so
+    this costs a fraction of the full test, and the views the rule removes, and their order,
+    are the same."""
+    seen = evaluator.seen_by(slot)
+    if len(seen) == 0:
         return float("inf")
+    if probe:
+        weak = seen[evaluator.values[seen] < threshold]
+        if len(weak) > probe:
+            fewest = weak[np.argsort(evaluator.views_per_point()[weak], kind="stable")[:probe]]
+            fewest.sort()
+            bound = float((threshold + evaluator.values_after(fewest, remove=(slot,))
+                           - evaluator.values[fewest]).min())
+            if bound < threshold:
+                return bound
+    edit = evaluator.try_edit(remove=(slot,))
     before = evaluator.values[edit.points]
     kept = np.where(before >= threshold, edit.values, threshold + edit.values - before)
     return float(kept.min())
@@ -82,13 +103,17 @@ def eliminate_redundant(evaluator: IncrementalEvaluator, threshold: float, max_v
     """
     budget = budget or Budget()
     candidates = evaluator.slots if slots is None else list(slots)
+    # Under the budget only the threshold rule removes views, and it needs exact values only
+    # of the views at or over the threshold: the others may be probed (see redundancy).
+    probe = 0 if max_views and len(evaluator) > max_views else PROBE_POINTS
     changed_at = np.zeros(len(evaluator.points), dtype=np.int64)
     edits = 1
     heap = []
     for slot in candidates:
         check_canceled()
         known = not budget.expired()
-        heap.append((-redundancy(evaluator, slot, threshold) if known else np.inf, slot, edits))
+        heap.append((-redundancy(evaluator, slot, threshold, probe) if known else np.inf, slot,
+                     edits))
     heapq.heapify(heap)
     removed = 0
     alive = set(candidates)
@@ -106,7 +131,7 @@ def eliminate_redundant(evaluator: IncrementalEvaluator, threshold: float, max_v
             continue
         seen = evaluator.seen_by(slot)
         if len(seen) and changed_at[seen].max() > stamp:
-            heapq.heappush(heap, (-redundancy(evaluator, slot, threshold), slot, edits))
+            heapq.heappush(heap, (-redundancy(evaluator, slot, threshold, probe), slot, edits))
             continue
         if not over_budget and (not remove_redundant or -negative < threshold):
             break
@@ -127,18 +152,46 @@ class AdjustSettings:
     max_evaluations: int
     cap: float
     min_gain: float
+    sample_points: int = 0
+    """Score each candidate pose on about this many of the points it affects (a fixed random
+    sample per view), then check the best pose on all of them before applying it; 0 = every
+    point, every time."""
+    scored: np.ndarray | None = None
+    """Boolean mask over the evaluator's points: score candidate poses on the affected points
+    in it instead (the iterative planner's drawn points), checking the best on all."""
 
 
 def adjust_view(evaluator: IncrementalEvaluator, slot: int, settings: AdjustSettings,
                 safety: SafetyChecker, constraints: FlightConstraints, check_canceled
                 ) -> int | None:
     """Nelder-Mead over (x, y, z, heading, pitch) of one view from its current pose; the
-    objective is the capped gain of the affected points, unsafe poses scoring nothing.
-    Applies the best pose when it gains more than ``min_gain``; returns the view's new slot,
-    or None when it stays."""
+    objective is the capped gain of the affected points (or of some of them, see
+    ``AdjustSettings.scored`` and ``sample_points``), unsafe poses scoring nothing. Applies the best pose
+    when its gain over every affected point is more than ``min_gain``; returns the view's new
+    slot, or None when it stays."""
     start = evaluator.pose(slot)
     heading0, pitch0 = (float(v) for v in optical_to_gimbal(start.rotation))
-    best: dict = {"gain": settings.min_gain, "edit": None}
+    seen_now = evaluator.seen_by(slot)
+    sampled = settings.scored
+    if sampled is None and settings.sample_points and len(seen_now) > settings.sample_points:
+        rng = np.random.default_rng(slot)
+        sampled = rng.random(len(evaluator.points)) < settings.sample_points / len(seen_now)
+    best: dict = {"gain": settings.min_gain, "pose": None, "seen": None, "edit": None}
+
+    def gain_of(pose: Pose) -> tuple[float, np.ndarray, Edit | None]:
+        """The pose's gain, what it sees, and the edit when every point was predicted."""
+        seen = evaluator.visible_points(pose)
+        if sampled is None:
+            edit = evaluator.try_edit(remove=(slot,), add=(pose,), add_seen=(seen,))
+            return capped_gain(edit, evaluator, settings.cap), seen, edit
+        affected = np.union1d(seen_now, seen)
+        points = affected[sampled[affected]]
+        if len(points) == 0:
+            return 0.0, seen, None
+        after = evaluator.values_after(points, remove=(slot,), add=(pose,), add_seen=(seen,))
+        before = evaluator.values[points]
+        return float(np.minimum(after, settings.cap).sum()
+                     - np.minimum(before, settings.cap).sum()), seen, None
 
     def loss(x: np.ndarray) -> float:
         check_canceled()
@@ -146,11 +199,10 @@ def adjust_view(evaluator: IncrementalEvaluator, slot: int, settings: AdjustSett
         pitch = pitch0 + x[4]
         if not -90.0 <= pitch <= 0.0 or not safety.viewpoints_ok(position, constraints)[0]:
             return 1.0  # worse than staying (gain 0)
-        edit = evaluator.try_edit(remove=(slot,),
-                                  add=(pose_from(position, heading0 + x[3], pitch),))
-        gain = capped_gain(edit, evaluator, settings.cap)
+        pose = pose_from(position, heading0 + x[3], pitch)
+        gain, seen, edit = gain_of(pose)
         if gain > best["gain"]:
-            best["gain"], best["edit"] = gain, edit
+            best.update(gain=gain, pose=pose, seen=seen, edit=edit)
         return -gain
 
     simplex = np.zeros((6, 5))
@@ -160,9 +212,14 @@ def adjust_view(evaluator: IncrementalEvaluator, slot: int, settings: AdjustSett
     minimize(loss, np.zeros(5), method="Nelder-Mead",
              options={"initial_simplex": simplex, "maxfev": settings.max_evaluations,
                       "xatol": 0.1, "fatol": settings.min_gain})
-    if best["edit"] is None:
+    if best["pose"] is None:
         return None
-    return evaluator.apply(best["edit"])[0]
+    edit = best["edit"]
+    if edit is None:  # scored on some points: check it on every point
+        edit = evaluator.try_edit(remove=(slot,), add=(best["pose"],), add_seen=(best["seen"],))
+        if capped_gain(edit, evaluator, settings.cap) <= settings.min_gain:
+            return None
+    return evaluator.apply(edit)[0]
 
 
 def adjust_views(evaluator: IncrementalEvaluator, slots: list[int], settings: AdjustSettings,

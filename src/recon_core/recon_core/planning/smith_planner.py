@@ -40,6 +40,9 @@ class Smith2018Config:
     """Initial simplex step in heading and pitch (degrees)."""
     evaluations_per_view: int = 40
     """Most objective evaluations of one view's simplex search."""
+    sample_points: int = 512
+    """Points a candidate pose is scored on (a fixed random sample of those it affects; the
+    best pose is checked on all before it is applied); 0 = all."""
     max_sweeps: int = 4
     """Most passes over all views; a pass in which no view improves ends the search."""
     min_gain: float = 0.01
@@ -52,8 +55,8 @@ class Smith2018Config:
             raise ValueError(f"initial_overlap must be in [0, 1), got {self.initial_overlap}")
         if self.step_m <= 0 or self.step_deg <= 0 or self.evaluations_per_view < 1:
             raise ValueError("step_m, step_deg and evaluations_per_view must be positive")
-        if self.max_sweeps < 0 or self.time_limit_s < 0 or self.target < 0:
-            raise ValueError("max_sweeps, time_limit_s and target must be >= 0")
+        if min(self.max_sweeps, self.time_limit_s, self.target, self.sample_points) < 0:
+            raise ValueError("max_sweeps, time_limit_s, target and sample_points must be >= 0")
 
 
 def safe_height(context: PlanningContext, constraints: FlightConstraints, above_m: float = 10.0
@@ -110,7 +113,8 @@ def plan_smith2018(context: PlanningContext, request: PlanRequest, config: Smith
     slots = evaluator.add([pose_from(p, 0.0, -90.0) for p in initial.positions])
     progress.report_values(1, evaluator)
     settings = AdjustSettings(config.step_m, config.step_deg, config.evaluations_per_view,
-                              target_for(request.predictor, config.target), config.min_gain)
+                              target_for(request.predictor, config.target), config.min_gain,
+                              config.sample_points)
     deadline = time.monotonic() + config.time_limit_s if config.time_limit_s else float("inf")
     adjust_views(evaluator, slots, settings, context.safety, constraints,
                  progress.check_canceled, config.max_sweeps, Budget(deadline),
