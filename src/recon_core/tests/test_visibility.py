@@ -83,6 +83,19 @@ def test_csr_from_pairs_and_counts():
     assert vis.point_index().tolist() == [0, 2, 2, 2]
 
 
+def test_csr_from_view_major_pairs_matches_any_order():
+    rng = np.random.default_rng(7)
+    point, view = rng.integers(0, 40, 500), rng.integers(0, 25, 500)  # with repeated pairs
+    by_view = np.argsort(view, kind="stable")
+    shuffled = Visibility.from_pairs(point, view, num_points=42, num_views=26)
+    view_major = Visibility.from_pairs(point[by_view], view[by_view], num_points=42, num_views=26)
+    assert np.array_equal(view_major.indptr, shuffled.indptr)
+    assert np.array_equal(view_major.view_index, shuffled.view_index)
+    assert view_major.indptr.dtype == np.int64 and view_major.view_index.dtype == np.int32
+    empty = Visibility.from_pairs([], [], num_points=3, num_views=2)
+    assert empty.counts().tolist() == [0, 0, 0] and len(empty.view_index) == 0
+
+
 def test_the_point_grid_culls_no_pair_the_exact_tests_keep():
     rng = np.random.default_rng(11)
     points = rng.uniform([-150, -150, 0], [150, 150, 40], (4000, 3))

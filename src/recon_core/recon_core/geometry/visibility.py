@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse
 import trimesh
 from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
@@ -49,21 +50,30 @@ class RayCaster:
             scene=self.scene, vertices=(vertices - self.shift).astype(np.float32),
             indices=np.asarray(mesh.faces, dtype=np.int32))
 
+    def to_local(self, points: np.ndarray) -> np.ndarray:
+        """Points in the scene's float32 frame (shifted by ``shift``), as Embree takes them."""
+        return (np.asarray(points, np.float64) - self.shift).astype(np.float32)
+
     def occluded(self, origins: np.ndarray, directions: np.ndarray,
                  distances: np.ndarray) -> np.ndarray:
         """True where a ray hits the mesh before ``distances`` (directions are unit vectors)."""
-        result = self.scene.run(
-            (np.asarray(origins, np.float64) - self.shift).astype(np.float32),
-            np.ascontiguousarray(directions, dtype=np.float32),
-            dists=np.array(distances, dtype=np.float32), query="OCCLUDED")
+        return self.occluded_local(self.to_local(origins), directions, distances)
+
+    def occluded_local(self, local_origins: np.ndarray, directions: np.ndarray,
+                       distances: np.ndarray) -> np.ndarray:
+        """`occluded` for origins already in the scene's float32 frame (`to_local`), as
+        `compute_visibility` builds them along with the rays."""
+        result = self.scene.run(np.ascontiguousarray(local_origins, dtype=np.float32),
+                                np.ascontiguousarray(directions, dtype=np.float32),
+                                dists=np.ascontiguousarray(distances, dtype=np.float32),
+                                query="OCCLUDED")
         return np.asarray(result) != -1
 
     def first_hit(self, origins: np.ndarray,
                   directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(face id or -1, distance or inf) of the first hit along each ray."""
-        out = self.scene.run(
-            (np.asarray(origins, np.float64) - self.shift).astype(np.float32),
-            np.ascontiguousarray(directions, dtype=np.float32), output=1)
+        out = self.scene.run(self.to_local(origins),
+                             np.ascontiguousarray(directions, dtype=np.float32), output=1)
         face = np.asarray(out["primID"])
         distance = np.where(face >= 0, np.asarray(out["tfar"], dtype=np.float64), np.inf)
         return face, distance
@@ -104,12 +114,25 @@ class Visibility:
     @classmethod
     def from_pairs(cls, point_index, view_index, num_points: int, num_views: int,
                    rays_cast: int = 0) -> Visibility:
+        """The incidence of (point, view) pairs given in any order."""
         point_index = np.asarray(point_index, dtype=np.int64)
         view_index = np.asarray(view_index, dtype=np.int64)
-        order = np.argsort(point_index * max(num_views, 1) + view_index)  # by point, then view
-        indptr = np.zeros(num_points + 1, dtype=np.int64)
-        np.cumsum(np.bincount(point_index, minlength=num_points), out=indptr[1:])
-        return cls(indptr, view_index[order].astype(np.int32), num_views, rays_cast)
+        if np.any(view_index[1:] < view_index[:-1]):
+            order = np.argsort(point_index * max(num_views, 1) + view_index)  # by point, then view
+            indptr = np.zeros(num_points + 1, dtype=np.int64)
+            np.cumsum(np.bincount(point_index, minlength=num_points), out=indptr[1:])
+            return cls(indptr, view_index[order].astype(np.int32), num_views, rays_cast)
+        # View-major pairs (what `compute_visibility` makes) are a CSR matrix with views as
+        # rows; its transpose, one counting sort, has points as rows and their views ascending.
+        index_type = np.int32 if len(point_index) < 2**31 else np.int64  # scipy keeps it
+        view_indptr = np.zeros(num_views + 1, dtype=index_type)
+        np.cumsum(np.bincount(view_index, minlength=num_views), out=view_indptr[1:])
+        by_view = scipy.sparse.csr_array((np.ones(len(point_index), dtype=bool),
+                                          point_index.astype(index_type), view_indptr),
+                                         shape=(num_views, num_points))
+        by_point = by_view.tocsc()
+        return cls(by_point.indptr.astype(np.int64), by_point.indices.astype(np.int32, copy=False),
+                   num_views, rays_cast)
 
 
 @dataclass
@@ -131,8 +154,9 @@ class PointGrid:
     origin: np.ndarray
     """The grid's minimum corner."""
     local_points: np.ndarray
-    """The points as float32 about ``origin`` (millimetres on city-sized scenes), converted
-    once here rather than on every visibility query."""
+    """(3, points): the points as float32 about ``origin`` (millimetres on city-sized scenes),
+    in ``order`` and one coordinate per row, so that a view's candidates are gathered from
+    runs and tested on contiguous rows; converted once here rather than on every query."""
 
     @classmethod
     def build(cls, points: np.ndarray, cell_m: float) -> PointGrid:
@@ -149,72 +173,156 @@ class PointGrid:
         cells = cell[order[first]]
         return cls(order, first, counts, origin + (cells + 0.5) * cell_m,
                    float(cell_m * np.sqrt(3.0) / 2.0), len(points), origin,
-                   (points - origin).astype(np.float32))
+                   np.ascontiguousarray((points[order] - origin).T, dtype=np.float32))
 
     def cells_in_view(self, positions: np.ndarray, rotations: np.ndarray, camera,
                       max_range: float) -> np.ndarray:
         """(views, cells): True where a cell's bounding sphere meets the view's frustum and
-        range (conservative: no point that passes the exact tests is in a rejected cell)."""
-        rel = (self.centres[None, :, :] - positions[:, None, :]).astype(np.float32)
-        x, y, z = np.moveaxis(np.matmul(rel, np.asarray(rotations, np.float32)), -1, 0)
-        r = self.radius
-        ok = z > -r
-        ok &= np.einsum("bnk,bnk->bn", rel, rel) <= (max_range + r) ** 2
-        # Each side plane through the centre of projection, x = slope * z (or y): the sphere
-        # meets the inside when its signed distance to the plane is above -r.
-        for coordinate, slope, sign in ((x, -camera.cx / camera.fx, 1.0),
-                                        (x, (camera.width - camera.cx) / camera.fx, -1.0),
-                                        (y, -camera.cy / camera.fy, 1.0),
-                                        (y, (camera.height - camera.cy) / camera.fy, -1.0)):
-            ok &= sign * (coordinate - slope * z) >= -r * np.sqrt(1.0 + slope * slope)
+        range (conservative: no point that passes the exact tests is in a rejected cell).
+
+        Each bound is a half-space or a ball about the view, so each test is one (views, 3) x
+        (3, cells) product, in float64 (einsum: BLAS threads only cost time on a product this
+        thin); the radius is padded by the float32 rounding of the exact tests (local
+        coordinates and the frustum's slopes)."""
+        local_views = np.asarray(positions, np.float64) - self.origin
+        centres = np.ascontiguousarray((self.centres - self.origin).T)
+        scale = max(float(np.abs(centres).max(initial=0.0)),
+                    float(np.abs(local_views).max(initial=0.0)))
+        radius = self.radius + 8 * float(np.finfo(np.float32).eps) * (scale + max_range)
+        x_axis, y_axis, z_axis = np.moveaxis(np.asarray(rotations, np.float64), -1, 0)
+        # In front (z > 0), then each side plane through the centre of projection, x = slope * z
+        # (or y): (normal into the frustum, its length).
+        planes = [(z_axis, 1.0)]
+        for axis, slope, sign in ((x_axis, -camera.cx / camera.fx, 1.0),
+                                  (x_axis, (camera.width - camera.cx) / camera.fx, -1.0),
+                                  (y_axis, -camera.cy / camera.fy, 1.0),
+                                  (y_axis, (camera.height - camera.cy) / camera.fy, -1.0)):
+            planes.append((sign * (axis - slope * z_axis), np.sqrt(1.0 + slope * slope)))
+        ok = np.ones((len(local_views), centres.shape[1]), dtype=bool)
+        for normal, length in planes:
+            bound = np.einsum("vk,vk->v", normal, local_views) - radius * length
+            ok &= np.einsum("vk,kc->vc", normal, centres) >= bound[:, None]
+        # |centre - view|^2 <= (range + radius)^2, expanded into one product as well.
+        squared = np.einsum("vk,kc->vc", -2.0 * local_views, centres)
+        squared += np.einsum("kc,kc->c", centres, centres)
+        ok &= squared <= ((max_range + radius) ** 2
+                          - np.einsum("vk,vk->v", local_views, local_views))[:, None]
         return ok
 
     def points_of(self, cells: np.ndarray) -> np.ndarray:
         """Indices of the points in the given cells."""
+        return self.order[self.slots_of(cells)]
+
+    def slots_of(self, cells: np.ndarray) -> np.ndarray:
+        """Where the points of the given cells are in ``order`` (and ``local_points``)."""
         counts = self.counts[cells]
         first = np.repeat(self.starts[cells] - np.cumsum(counts) + counts, counts)
-        return self.order[first + np.arange(int(counts.sum()))]
+        return first + np.arange(int(counts.sum()))
 
 
 def candidate_pairs(points: np.ndarray, normals: np.ndarray, views: ViewSet,
                     view_slice: slice, config: VisibilityConfig, grid: PointGrid | None = None):
     """Point-view pairs of one block of views that pass the image, range and facing tests.
 
-    The grid's cells are culled first; each view then tests only the points of its cells,
-    in float32, comparing x and y with the frustum's slopes instead of dividing by depth.
-    Returns (point index, view index, ray origins, unit directions, distances to the view).
+    Returns (point index, view index, ray origins, unit directions, distances to the view);
+    the pairs are view-major.
     """
     grid = grid or PointGrid.build(points, config.cull_cell_m)
+    point_idx, view_idx = _pairs_in_view(grid, normals, views, view_slice, config)
+    origins, directions, ray_length = _rays_to_views(points, normals, views.positions, point_idx,
+                                                     view_idx, config.occlusion_offset,
+                                                     np.float64)
+    return point_idx, view_idx, origins, directions, ray_length
+
+
+def _pairs_in_view(grid: PointGrid, normals: np.ndarray, views: ViewSet, view_slice: slice,
+                   config: VisibilityConfig, chunk: int = 1 << 15) -> tuple[np.ndarray, np.ndarray]:
+    """(point index, view index) of the pairs that pass the image, range and facing tests,
+    view-major.
+
+    The grid's cells are culled first; the points of the cells left are then tested in
+    float32, comparing x and y with the frustum's slopes instead of dividing by depth, for
+    runs of views with about ``chunk`` candidates at a time (few numpy calls per view, and
+    temporaries that stay in cache).
+    """
     positions = views.positions[view_slice]
     rotations = views.rotations[view_slice].astype(np.float32)
     camera = views.camera
-    cells_ok = grid.cells_in_view(positions, rotations, camera, config.max_range)
-    local_views = (positions - grid.origin).astype(np.float32)
-    point_parts, view_parts = [], []
-    for k in range(len(positions)):
-        candidates = grid.points_of(np.flatnonzero(cells_ok[k]))
-        if len(candidates) == 0:
-            continue
-        rel = grid.local_points[candidates] - local_views[k]   # view -> point
-        x, y, z = (rel @ rotations[k]).T                   # R^T (x - v)
+    view_of_cell, cells = np.nonzero(grid.cells_in_view(positions, rotations, camera,
+                                                        config.max_range))
+    cell_start = np.concatenate([[0], np.cumsum(np.bincount(view_of_cell,
+                                                            minlength=len(positions)))])
+    candidate_counts = np.bincount(view_of_cell, weights=grid.counts[cells],
+                                   minlength=len(positions)).astype(np.int64)
+    local_views = (positions - grid.origin).astype(np.float32)[:, :, None]
+    left, right = -camera.cx / camera.fx, (camera.width - camera.cx) / camera.fx
+    top, bottom = -camera.cy / camera.fy, (camera.height - camera.cy) / camera.fy
+    point_parts, pair_counts = [np.zeros(0, np.int64)], np.zeros(len(positions), np.int64)
+    for first, last in _runs(candidate_counts, chunk):
+        slots = grid.slots_of(cells[cell_start[first]:cell_start[last]])
+        candidates = grid.order[slots]
+        rel = np.take(grid.local_points, slots, axis=1)    # view -> point, one row per axis
+        camera_frame = np.empty_like(rel)
+        end = np.cumsum(candidate_counts[first:last])
+        for view, stop in zip(range(first, last), end):
+            run = slice(stop - candidate_counts[view], stop)
+            rel[:, run] -= local_views[view]
+            np.matmul(rotations[view].T, rel[:, run], out=camera_frame[:, run])  # R^T (x - v)
+        x, y, z = camera_frame
         mask = z > 1e-6
-        mask &= x >= (-camera.cx / camera.fx) * z
-        mask &= x <= ((camera.width - camera.cx) / camera.fx) * z
-        mask &= y >= (-camera.cy / camera.fy) * z
-        mask &= y <= ((camera.height - camera.cy) / camera.fy) * z
-        mask &= np.einsum("nk,nk->n", rel, rel) <= config.max_range ** 2
+        mask &= x >= left * z
+        mask &= x <= right * z
+        mask &= y >= top * z
+        mask &= y <= bottom * z
+        mask &= np.einsum("kn,kn->n", rel, rel) <= config.max_range ** 2
         if config.front_facing_only:
-            mask &= np.einsum("nk,nk->n", normals[candidates].astype(np.float32), rel) < 0
-        point_parts.append(candidates[mask])
-        view_parts.append(np.full(int(mask.sum()), k + view_slice.start, dtype=np.int64))
-    point_idx = np.concatenate(point_parts) if point_parts else np.zeros(0, np.int64)
-    view_idx = np.concatenate(view_parts) if view_parts else np.zeros(0, np.int64)
-    origins = (np.take(points, point_idx, axis=0)
-               + config.occlusion_offset * np.take(normals, point_idx, axis=0))
-    to_view = np.take(views.positions, view_idx, axis=0) - origins
-    ray_length = np.linalg.norm(to_view, axis=1)
-    directions = to_view / np.maximum(ray_length, 1e-12)[:, None]
-    return point_idx, view_idx, origins, directions, ray_length
+            local_normals = np.take(normals, candidates, axis=0).T.astype(np.float32, order="C")
+            mask &= np.einsum("kn,kn->n", local_normals, rel) < 0
+        kept = np.flatnonzero(mask)
+        point_parts.append(candidates[kept])
+        pair_counts[first:last] = np.diff(np.searchsorted(kept, end), prepend=0)
+    view_idx = np.repeat(np.arange(view_slice.start, view_slice.start + len(positions)), pair_counts)
+    return np.concatenate(point_parts), view_idx
+
+
+def _runs(sizes: np.ndarray, target: int):
+    """(first, last) of consecutive runs of items with about ``target`` in all (at least one
+    item each)."""
+    ends = np.cumsum(sizes)
+    first = 0
+    while first < len(sizes):
+        last = int(np.searchsorted(ends, ends[first] - sizes[first] + target, side="right"))
+        last = max(first + 1, last)
+        yield first, last
+        first = last
+
+
+def _rays_to_views(points: np.ndarray, normals: np.ndarray, positions: np.ndarray,
+                   point_idx: np.ndarray, view_idx: np.ndarray, occlusion_offset: float,
+                   dtype, shift: np.ndarray | None = None, chunk: int = 1 << 14):
+    """(origins, unit directions, lengths) as ``dtype`` of the occlusion rays from the points,
+    lifted along their normals, to the views; origins about ``shift`` when given (a
+    `RayCaster`'s frame). Computed in float64, ``chunk`` rays at a time so that the
+    temporaries stay in cache."""
+    origins = np.empty((len(point_idx), 3), dtype)
+    directions = np.empty((len(point_idx), 3), dtype)
+    ray_length = np.empty(len(point_idx), dtype)
+    for start in range(0, len(point_idx), chunk):
+        part = slice(start, start + chunk)
+        origin = np.take(points, point_idx[part], axis=0)
+        origin += occlusion_offset * np.take(normals, point_idx[part], axis=0)
+        to_view = np.take(positions, view_idx[part], axis=0)
+        to_view -= origin
+        origins[part] = origin if shift is None else origin - shift
+        squares = np.square(to_view, out=origin)
+        length = squares[:, 0] + squares[:, 1]            # as np.linalg.norm sums them
+        length += squares[:, 2]
+        np.sqrt(length, out=length)
+        ray_length[part] = length
+        np.maximum(length, 1e-12, out=length)
+        for axis in range(3):                             # long loops, not rows of three
+            np.divide(to_view[:, axis], length, out=directions[part, axis])
+    return origins, directions, ray_length
 
 
 def compute_visibility(points: np.ndarray, normals: np.ndarray, views: ViewSet,
@@ -235,11 +343,14 @@ def compute_visibility(points: np.ndarray, normals: np.ndarray, views: ViewSet,
     block = max(1, config.pair_batch // len(grid.centres))
     point_parts, view_parts, rays = [], [], 0
     for start in range(0, num_views, block):
-        point_idx, view_idx, origins, directions, length = candidate_pairs(
-            points, normals, views, slice(start, min(start + block, num_views)), config, grid)
+        point_idx, view_idx = _pairs_in_view(grid, normals, views,
+                                             slice(start, min(start + block, num_views)), config)
         if len(point_idx) == 0:
             continue
-        visible = ~caster.occluded(origins, directions, length)
+        origins, directions, length = _rays_to_views(points, normals, views.positions, point_idx,
+                                                     view_idx, config.occlusion_offset,
+                                                     np.float32, caster.shift)
+        visible = np.flatnonzero(~caster.occluded_local(origins, directions, length))
         rays += len(point_idx)
         point_parts.append(point_idx[visible])
         view_parts.append(view_idx[visible])
