@@ -40,9 +40,10 @@ class Smith2018Config:
     """Initial simplex step in heading and pitch (degrees)."""
     evaluations_per_view: int = 40
     """Most objective evaluations of one view's simplex search."""
-    sample_points: int = 512
+    sample_points: int = 0
     """Points a candidate pose is scored on (a fixed random sample of those it affects; the
-    best pose is checked on all before it is applied); 0 = all."""
+    best pose is checked on all before it is applied); 0 = all, as Smith et al. score. A few
+    hundred cut the learned predictor's cost per evaluation in proportion."""
     max_sweeps: int = 4
     """Most passes over all views; a pass in which no view improves ends the search."""
     min_gain: float = 0.01
