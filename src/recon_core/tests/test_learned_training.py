@@ -94,6 +94,40 @@ def test_training_writes_weights_card_log_and_curves_and_learns(trained):
     assert record["manifest_sha256"] in (run / MODEL_CARD).read_text()
 
 
+def test_fewer_views_keeps_a_random_half_and_one_view_of_every_seen_point():
+    import torch
+
+    from recon_core.learning.train import fewer_views
+
+    valid = torch.zeros(400, 12, dtype=torch.bool)
+    counts = torch.arange(400) % 13
+    for row, count in enumerate(counts):
+        valid[row, :count] = True
+    kept = fewer_views(valid, torch.Generator().manual_seed(0))
+    assert not (kept & ~valid).any()  # only views the point had
+    assert torch.equal(kept.any(dim=1), valid.any(dim=1))  # one kept wherever there was one
+    share = kept.sum() / valid.sum()
+    assert 0.45 < float(share) < 0.65, share  # about half, plus the one always kept
+
+
+def test_the_monotone_penalty_lowers_predictions_that_rise_with_fewer_views(trained, tmp_path):
+    """TrainConfig.monotone_weight: the validation share of points whose completeness rises
+    when half their views go falls below the unpenalised run's."""
+    import csv
+
+    dataset, run, config, _ = trained
+    penalised = tmp_path / "penalised"
+    train(dataclasses.replace(config, out=str(penalised), monotone_weight=5.0), command="test")
+
+    def last_share(directory):
+        rows = list(csv.DictReader(open(directory / LOG_CSV, encoding="utf-8")))
+        assert all(np.isnan(float(r["val_rises_with_fewer_views"])) for r in rows if r["phase"] == "phase1")
+        return float(rows[-1]["val_rises_with_fewer_views"])
+
+    plain, fewer = last_share(run), last_share(penalised)
+    assert 0.0 <= fewer < plain, (plain, fewer)
+
+
 def test_a_finished_run_resumes_without_retraining_and_extends(trained):
     dataset, run, config, record = trained
     again = train(config, command="test")

@@ -40,6 +40,13 @@ class TrainConfig:
     """AdamW learning rate (constant after a one-epoch linear warm-up)."""
     weight_decay: float = 1e-4
     """AdamW weight decay."""
+    monotone_weight: float = 0.0
+    """Weight of a penalty, in phase 2, on a completeness prediction that rises when views are
+    taken away: each batch also runs with a random half of every point's views (one kept at
+    least), adding max(0, logit(fewer views) - logit(all)). More images do not make a surface
+    less complete, but a network trained on fixed view sets need not learn it: on the demo's
+    block, the views the iterative planner added lowered the shipped network's prediction for
+    47 % of the points they see (README, learned predictor); 0 = off."""
     yaw_augmentation: bool = True
     """Rotate each point's tangent features by a random yaw: an exact rotation of the scene
     (prediction.features), so the network learns that North is arbitrary."""

@@ -137,6 +137,16 @@ def _rotate_yaw(features: torch.Tensor, generator: torch.Generator) -> torch.Ten
     return features
 
 
+def fewer_views(valid: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """A random half of each point's views (TrainConfig.monotone_weight), the first always
+    kept, so a point that had views keeps one."""
+    kept = valid & (torch.rand(valid.shape, generator=generator) < 0.5)
+    first = torch.argmax(valid.to(torch.int8), dim=1)
+    rows = torch.nonzero(valid.any(dim=1)).squeeze(1)
+    kept[rows, first[rows]] = True
+    return kept
+
+
 def _use_bf16(config: TrainConfig, device: str) -> bool:
     if config.precision == "auto":
         return bf16_is_fast(device)
@@ -146,17 +156,30 @@ def _use_bf16(config: TrainConfig, device: str) -> bool:
 
 
 def predict_table(net: SpatialNet, table: PointTable, device: str, bf16: bool,
-                  batch_size: int = 1024) -> np.ndarray:
-    """Normalised outputs (N, targets) of every point of a table."""
+                  batch_size: int = 1024, fewer_views_seed: int | None = None) -> np.ndarray:
+    """Normalised outputs (N, targets) of every point of a table; with ``fewer_views_seed``,
+    from a seeded random half of each point's views (:func:`fewer_views`)."""
     net.eval()
     out = np.zeros((len(table), len(TARGETS)), dtype=np.float32)
     order = torch.argsort(table.counts)
+    generator = torch.Generator().manual_seed(fewer_views_seed or 0)
     with torch.inference_mode(), torch.autocast(device.split(":")[0], torch.bfloat16,
                                                 enabled=bf16):
         for points in torch.split(order, batch_size):
             features, valid = table.batch(points)
+            if fewer_views_seed is not None:
+                valid = fewer_views(valid, generator)
             out[points.numpy()] = net(features.to(device), valid.to(device)).float().cpu().numpy()
     return out
+
+
+def rises_with_fewer_views(net: SpatialNet, table: PointTable, outputs: np.ndarray,
+                           points: np.ndarray, device: str, bf16: bool, seed: int) -> float:
+    """Share of ``points`` whose completeness logit rises by more than 0.05 when half their
+    views are taken away (what TrainConfig.monotone_weight penalises)."""
+    fewer = predict_table(net, table, device, bf16, fewer_views_seed=seed)
+    column = TARGETS.index("completeness")
+    return float(np.mean(fewer[points, column] > outputs[points, column] + 0.05)) if len(points) else 0.0
 
 
 def validation_scores(outputs: np.ndarray, table: PointTable, phase: Phase) -> dict:
@@ -322,6 +345,12 @@ def train(config: TrainConfig, resume: bool = True, command: str = "") -> dict:
                     outputs = net(features.to(device), valid.to(device))
                 loss = _loss(outputs.float(), train_targets[batch].to(device), phase,
                              accuracy_points[batch].to(device), config.completeness_loss)
+                if config.monotone_weight and phase.target == "completeness":
+                    fewer = fewer_views(valid, generator)
+                    with torch.autocast(device.split(":")[0], torch.bfloat16, enabled=bf16):
+                        subset = net(features.to(device), fewer.to(device))
+                    loss = loss + config.monotone_weight * F.relu(
+                        subset[:, 1].float() - outputs[:, 1].float()).mean()
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
@@ -333,6 +362,9 @@ def train(config: TrainConfig, resume: bool = True, command: str = "") -> dict:
             val_loss = float(_loss(torch.from_numpy(outputs[val_points]), val_targets[val_points],
                                    phase, val_accuracy_points[val_points], config.completeness_loss))
             scores = validation_scores(outputs, val_table, phase)
+            scores["val_rises_with_fewer_views"] = rises_with_fewer_views(
+                net, val_table, outputs, val_points.numpy(), device, bf16, config.seed) \
+                if phase.target == "completeness" else float("nan")
             row = {"phase": phase.name, "epoch": epoch + 1, "step": len(state["history"]) + 1,
                    "train_loss": total / max(seen, 1), "val_loss": val_loss, **scores,
                    "epoch_seconds": time.perf_counter() - epoch_started,
