@@ -361,3 +361,14 @@ def test_the_image_branch_trains_on_the_dataset_and_fills_the_eval_column(tiny, 
     assert all(r["learned_images"] is None for r in accuracy)
     assert any(abs(r["learned_images"] - r["learned"]) > 1e-4 for r in completeness)  # it trained
     assert result["mean"]["completeness"]["learned_images_rows"] == len(completeness)
+
+    # The monotone penalty, on the same tables and feature network: fewer of the validation
+    # points' predictions rise when half their views go.
+    penalised = train_images(dataclasses.replace(
+        config, out=str(tmp_path / "penalised"), monotone_weight=20.0,
+        feature_weights=str(run / "image_features.pt"), cache_dir=str(run / "cache")), command="test")
+
+    def last_share(record):
+        return json.loads(record["history"])[-1]["val_rises_with_fewer_views"]
+
+    assert 0.0 <= last_share(penalised) < last_share(record), (last_share(record), last_share(penalised))

@@ -35,6 +35,7 @@ import trimesh
 from tqdm import tqdm
 
 from recon_core.geometry.views_io import load_views
+from recon_core.geometry.visibility import Visibility
 from recon_core.learning.tables import manifest_hash, read_manifest, read_sample_file
 from recon_core.metrics import spearman
 from recon_core.prediction import image_branch as ib
@@ -89,6 +90,11 @@ class ImageTrainConfig:
     """AdamW learning rate of stage 2."""
     weight_decay: float = 1e-4
     """AdamW weight decay of both stages."""
+    monotone_weight: float = 0.0
+    """Weight of the penalty on a prediction that rises when half a point's views are taken
+    away (learning.config.TrainConfig.monotone_weight): each point's table row also holds the
+    frozen spatial network's token and logit from a random half of its views; 0 = off. The
+    log's val_rises_with_fewer_views is measured either way."""
     threads: int = 0
     """torch CPU threads; 0 = torch's default."""
     device: str = "auto"
@@ -295,6 +301,9 @@ class BranchTable:
     tokens_of_file: list[int]
     """Index into level_tokens of each file."""
     files: list[dict]
+    fewer_tokens: torch.Tensor
+    fewer_logits: torch.Tensor
+    """The spatial token and logit from a random half of each point's views (one kept)."""
 
     def batch(self, points: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """Padded pre-flight tokens (B, K, TOKEN_DIM) and mask (B, K) of table points."""
@@ -318,7 +327,8 @@ class BranchTable:
                     "targets": self.targets, "file_id": self.file_id, "local": self.local,
                     "level_tokens": [{"indptr": torch.from_numpy(t.indptr),
                                       "tokens": torch.from_numpy(t.tokens)} for t in self.level_tokens],
-                    "tokens_of_file": self.tokens_of_file, "files": [e["file"] for e in self.files]},
+                    "tokens_of_file": self.tokens_of_file, "files": [e["file"] for e in self.files],
+                    "fewer_tokens": self.fewer_tokens, "fewer_logits": self.fewer_logits},
                    partial)
         partial.replace(path)
 
@@ -330,7 +340,8 @@ class BranchTable:
                    stored["file_id"], stored["local"],
                    [ib.PreflightTokens(t["indptr"].numpy(), t["tokens"].numpy())
                     for t in stored["level_tokens"]],
-                   list(stored["tokens_of_file"]), [by_file[f] for f in stored["files"]])
+                   list(stored["tokens_of_file"]), [by_file[f] for f in stored["files"]],
+                   stored["fewer_tokens"], stored["fewer_logits"])
 
 
 def _table_key(config: ImageTrainConfig, entries: list[dict], spatial_path: Path,
@@ -338,7 +349,7 @@ def _table_key(config: ImageTrainConfig, entries: list[dict], spatial_path: Path
     digest = hashlib.sha256()
     digest.update(json.dumps([sorted(e["sha256"] for e in entries), config.max_points_per_file,
                               config.branch.max_views, config.preflight_max_range, seed,
-                              ib.TOKEN_DIM, ib.DISTINCTIVENESS_CELLS]).encode())
+                              ib.TOKEN_DIM, ib.DISTINCTIVENESS_CELLS, "fewer views"]).encode())
     digest.update(Path(spatial_path).read_bytes())
     for scene in sorted({e["scene"] for e in entries}):  # re-rendered images or new proxies
         files = sorted((Path(config.dataset) / "scenes" / scene).glob("proxy_*.ply"))
@@ -369,8 +380,10 @@ def build_branch_table(config: ImageTrainConfig, entries: list[dict], spatial, f
     from recon_core.prediction.learned import predict_points
 
     rng = np.random.default_rng(seed)
+    halving = np.random.default_rng([seed, 1])  # its own stream: the points drawn stay the same
     maps_cache: dict = {}
-    parts = {"tokens": [], "logits": [], "targets": [], "file": [], "local": []}
+    parts = {"tokens": [], "logits": [], "targets": [], "file": [], "local": [],
+             "fewer_tokens": [], "fewer_logits": []}
     level_tokens, level_keys, tokens_of_file, files = [], [], [], []
     for entry in tqdm(sorted(entries, key=lambda e: (e["scene"], e["level"])), desc=desc, leave=False):
         sample = read_sample_file(Path(config.dataset), entry)
@@ -384,9 +397,14 @@ def build_branch_table(config: ImageTrainConfig, entries: list[dict], spatial, f
         labelled = np.nonzero(np.isfinite(sample.completeness))[0]
         if 0 < config.max_points_per_file < len(labelled):
             labelled = np.sort(rng.choice(labelled, config.max_points_per_file, replace=False))
+        visibility = sample.visibility.rows(labelled)
         outputs, tokens = predict_points(spatial.net, sample.points[labelled], sample.normals[labelled],
-                                         sample.views, sample.visibility.rows(labelled), 2048, device,
-                                         with_tokens=True)
+                                         sample.views, visibility, 2048, device, with_tokens=True)
+        fewer_outputs, fewer_tokens = predict_points(
+            spatial.net, sample.points[labelled], sample.normals[labelled], sample.views,
+            half_the_views(visibility, halving), 2048, device, with_tokens=True)
+        parts["fewer_tokens"].append(torch.from_numpy(fewer_tokens).half())
+        parts["fewer_logits"].append(torch.from_numpy(fewer_outputs[:, 1]))
         parts["tokens"].append(torch.from_numpy(tokens).half())
         parts["logits"].append(torch.from_numpy(outputs[:, 1]))
         parts["targets"].append(torch.from_numpy(sample.completeness[labelled].astype(np.float32)))
@@ -396,17 +414,30 @@ def build_branch_table(config: ImageTrainConfig, entries: list[dict], spatial, f
         files.append(entry)
     return BranchTable(torch.cat(parts["tokens"]), torch.cat(parts["logits"]),
                        torch.cat(parts["targets"]), torch.cat(parts["file"]),
-                       torch.cat(parts["local"]), level_tokens, tokens_of_file, files)
+                       torch.cat(parts["local"]), level_tokens, tokens_of_file, files,
+                       torch.cat(parts["fewer_tokens"]), torch.cat(parts["fewer_logits"]))
 
 
-def _predict_branch(branch: ib.ImageBranch, table: BranchTable, device: str) -> np.ndarray:
+def half_the_views(visibility: Visibility, rng: np.random.Generator) -> Visibility:
+    """Each point's views, a random half of them kept (its first always, where it has one)."""
+    keep = rng.random(len(visibility.view_index)) < 0.5
+    keep[visibility.indptr[:-1][visibility.counts() > 0]] = True
+    return Visibility.from_pairs(visibility.point_index()[keep], visibility.view_index[keep],
+                                 visibility.num_points, visibility.num_views)
+
+
+def _predict_branch(branch: ib.ImageBranch, table: BranchTable, device: str,
+                    fewer: bool = False) -> np.ndarray:
+    """Logits of every table point (``fewer``: from the rows' halved view sets)."""
+    spatial_tokens = table.fewer_tokens if fewer else table.spatial_tokens
+    spatial_logits = table.fewer_logits if fewer else table.spatial_logits
     branch.eval()
     out = np.zeros(len(table.targets), np.float32)
     with torch.inference_mode():
         for points in np.array_split(np.arange(len(out)), max(1, len(out) // 1024)):
             tokens, valid = table.batch(points)
-            delta = branch(table.spatial_tokens[points].to(device), tokens.to(device), valid.to(device))
-            out[points] = (table.spatial_logits[points] + delta.cpu()).numpy()
+            delta = branch(spatial_tokens[points].to(device), tokens.to(device), valid.to(device))
+            out[points] = (spatial_logits[points] + delta.cpu()).numpy()
     return out
 
 
@@ -471,14 +502,21 @@ def train_images(config: ImageTrainConfig, command: str = "") -> dict:
             tokens, valid = train_table.batch(points)
             delta = branch(train_table.spatial_tokens[points].to(device), tokens.to(device),
                            valid.to(device))
-            loss = F.binary_cross_entropy_with_logits(
-                train_table.spatial_logits[points].to(device) + delta, train_table.targets[points].to(device))
+            logits = train_table.spatial_logits[points].to(device) + delta
+            loss = F.binary_cross_entropy_with_logits(logits, train_table.targets[points].to(device))
+            if config.monotone_weight:
+                fewer = train_table.fewer_logits[points].to(device) + branch(
+                    train_table.fewer_tokens[points].to(device), tokens.to(device), valid.to(device))
+                loss = loss + config.monotone_weight * F.relu(fewer - logits).mean()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             total += float(loss.detach()) * len(points)
             seen += len(points)
-        scores = _file_spearman(_predict_branch(branch, val_table, device), val_table)
+        val_logits = _predict_branch(branch, val_table, device)
+        scores = _file_spearman(val_logits, val_table)
+        scores["val_rises_with_fewer_views"] = float(np.mean(
+            _predict_branch(branch, val_table, device, fewer=True) > val_logits + 0.05))
         row = {"epoch": epoch + 1, "train_loss": total / max(seen, 1), **scores,
                "epoch_seconds": time.perf_counter() - epoch_started}
         history.append(row)
