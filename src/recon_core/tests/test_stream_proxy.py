@@ -34,8 +34,11 @@ def test_stream_faults_are_counted_and_skipped(tmp_path, preflight):
     _, views, frames = preflight
     builder = StreamProxyBuilder(tmp_path, StreamProxyConfig(stamp_tolerance_s=0.02, max_lag_s=2.0))
     raw = frames[0].tobytes()
-    assert builder.add_image(0.0, raw, 400, 300, "rgb8") == "no camera info yet"
-    builder.set_camera(CAMERA)
+    assert builder.add_image(0.0, raw, 400, 300, "rgb8") is None  # held for the camera info
+    assert builder.add_image(0.5, raw, 640, 480, "rgb8") is None
+    assert builder.progress()["waiting_for_camera_info"] == 2 and builder.progress()["waiting_for_pose"] == 0
+    builder.set_camera(CAMERA)  # the held images are taken now: one waits for its pose
+    assert builder.progress()["waiting_for_camera_info"] == 0 and builder.progress()["waiting_for_pose"] == 1
     assert builder.add_image(1.0, raw, 400, 300, "16UC1") == "unsupported encoding"
     assert builder.add_image(1.0, raw[:-3], 400, 300, "rgb8") == "malformed image"
     assert builder.add_image(1.0, raw, 640, 480, "rgb8") == "image size differs from the camera info"
@@ -50,9 +53,9 @@ def test_stream_faults_are_counted_and_skipped(tmp_path, preflight):
     assert builder.add_image(5.0, raw, 400, 300, "rgb8") is None  # 3 s later it gives up
     assert builder.add_image(-2.0, raw, 400, 300, "bgr8") == "out of order"
     assert builder.frames == 1
-    assert builder.skipped == {"no camera info yet": 1, "unsupported encoding": 1, "malformed image": 1,
-                               "image size differs from the camera info": 1, "malformed pose": 2,
-                               "duplicate stamp": 1, "no pose within the tolerance": 1,
+    assert builder.skipped == {"unsupported encoding": 1, "malformed image": 1,
+                               "image size differs from the camera info": 2, "malformed pose": 2,
+                               "duplicate stamp": 1, "no pose within the tolerance": 2,
                                "out of order": 1}
     assert builder.progress()["waiting_for_pose"] == 1  # the image at 5 s
     with pytest.raises(ValueError, match="needs at least"):

@@ -102,6 +102,9 @@ class StreamProxyBuilder:
         self._poses: list[tuple[np.ndarray, np.ndarray]] = []
         self._pending: list[tuple[float, Path]] = []
         """Images waiting for a pose: (stamp, file)."""
+        self._before_camera: list[tuple] = []
+        """Images that came before the camera info, held (raw) until it comes: a replayed bag
+        or a driver may publish the first frames before CameraInfo is received."""
         self._frames: list[tuple[float, Path, np.ndarray, np.ndarray]] = []
         """Paired frames: (stamp, image file, position, rotation)."""
         self._stamps: set[float] = set()
@@ -120,6 +123,9 @@ class StreamProxyBuilder:
             self._undistort_maps = cv2.initUndistortRectifyMap(
                 matrix, np.array(camera.distortion), None, matrix, (camera.width, camera.height),
                 cv2.CV_32FC1)
+        held, self._before_camera = self._before_camera, []
+        for image in held:
+            self._take_image(*image)
 
     def add_pose(self, stamp_s: float, position, rotation) -> None:
         """A camera pose in ``map``: centre (3,) and optical-to-map rotation (3, 3)."""
@@ -138,8 +144,19 @@ class StreamProxyBuilder:
 
     def add_image(self, stamp_s: float, data: bytes | np.ndarray, width: int, height: int,
                   encoding: str) -> str | None:
-        """One image (raw sensor_msgs/Image bytes); None when kept, else why it was skipped."""
+        """One image (raw sensor_msgs/Image bytes); None when kept (or held until the camera
+        info comes), else why it was skipped."""
         self.received += 1
+        if self.camera is None and encoding in ENCODINGS:
+            if len(self._before_camera) >= self.config.max_images:
+                self.skipped["over the image limit"] += 1
+                return "over the image limit"
+            self._before_camera.append((stamp_s, bytes(data), width, height, encoding))
+            return None
+        return self._take_image(stamp_s, data, width, height, encoding)
+
+    def _take_image(self, stamp_s: float, data: bytes | np.ndarray, width: int, height: int,
+                    encoding: str) -> str | None:
         reason = self._image_problem(stamp_s, data, width, height, encoding)
         if reason is not None:
             self.skipped[reason] += 1
@@ -160,8 +177,6 @@ class StreamProxyBuilder:
     def _image_problem(self, stamp_s, data, width, height, encoding) -> str | None:
         if encoding not in ENCODINGS:
             return "unsupported encoding"
-        if self.camera is None:
-            return "no camera info yet"
         if (width, height) != (self.camera.width, self.camera.height):
             return "image size differs from the camera info"
         if len(data) != width * height * ENCODINGS[encoding]:
@@ -204,7 +219,8 @@ class StreamProxyBuilder:
     def progress(self) -> dict:
         """Counts for a progress topic: received, paired, waiting, skipped by reason."""
         return {"received": self.received, "paired": len(self._frames),
-                "waiting_for_pose": len(self._pending), "skipped": dict(self.skipped)}
+                "waiting_for_pose": len(self._pending),
+                "waiting_for_camera_info": len(self._before_camera), "skipped": dict(self.skipped)}
 
     # --- the proxy -------------------------------------------------------------------------
     def build(self, ground_z: float | None = None, progress: bool = False) -> StreamProxy:
