@@ -18,6 +18,7 @@ from recon_core.geometry.sampling import sample_surface
 from recon_core.planning import PlanningContext, PlanRequest, plan_acquisition
 from recon_core.planning.constraints import FlightConstraints
 from recon_core.planning.evaluation import Pose
+from recon_core.planning.pipeline import Progress
 from recon_core.planning.tour import TourConfig
 
 CAMERA = CameraModel.from_hfov(800, 600, 70.0)
@@ -64,14 +65,19 @@ def evaluation_rates(context: PlanningContext, predictor: str, views: int = 200,
 
 def plan_once(context: PlanningContext, planner: str, predictor: str, block: float,
               limit: float = TIME_LIMIT_S) -> dict:
+    """One planning run; ``iterations`` is the last iteration the planner reported, and
+    ``stopped_by_limit`` whether it ran to its time limit rather than ending by its own rule."""
     constraints = FlightConstraints(min_altitude=20.0, max_altitude=120.0,
                                     max_images=0 if planner == "oblique" else MAX_IMAGES[block])
     request = PlanRequest(camera=CAMERA, planner=planner, predictor=predictor,
                           constraints=constraints, tour=TourConfig(time_limit_s=2.0),
                           parameters={} if planner == "oblique" else {"time_limit_s": limit})
+    progress = Progress()
     started = time.perf_counter()
-    result = plan_acquisition(context, request)
-    return {"seconds": time.perf_counter() - started, "views": len(result.views),
+    result = plan_acquisition(context, request, progress)
+    seconds = time.perf_counter() - started
+    return {"seconds": seconds, "views": len(result.views), "iterations": progress.last_iteration,
+            "stopped_by_limit": planner != "oblique" and seconds >= limit,
             "mean": result.mean_reconstructability, "p10": result.p10_reconstructability,
             "path_length_m": result.path_length_m, "flight_time_s": result.flight_time_s,
             "climb_views": result.climb_views,
@@ -99,6 +105,17 @@ def run(results: dict, blocks=BLOCKS_M, runs=RUNS, save=lambda results: None) ->
                   f"{row['views']} views, mean {row['mean']:.2f}", flush=True)
             save(results)
     return section
+
+
+def run_goal(results: dict) -> dict:
+    """Only the issue's goal row (300 m block, iterative + learned, 10 minutes) into
+    ``results["planner_goal"]``: the whole planner section takes over an hour."""
+    scene = load_scene(DEN_HAAG, crop_size=300.0)
+    samples = sample_surface(scene.mesh, SPACING_M)
+    row = plan_once(PlanningContext(scene.mesh, samples), "iterative", "learned", 300.0, GOAL_LIMIT_S)
+    results["planner_goal"] = {"block": "300m", "points": len(samples),
+                               "max_images": MAX_IMAGES[300.0], **row}
+    return results["planner_goal"]
 
 
 if __name__ == "__main__":

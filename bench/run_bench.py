@@ -3,6 +3,7 @@
     make bench            # or: .venv/bin/python bench/run_bench.py
     .venv/bin/python bench/run_bench.py planners    # only the visibility and planner sections
     .venv/bin/python bench/run_bench.py learned     # only the learned predictor and the service
+    .venv/bin/python bench/run_bench.py goal        # only the 300 m iterative + learned planning
 
 Scene: the bundled Den Haag model cropped to a 300 m block. Views: a nadir + 4-oblique grid.
 """
@@ -224,10 +225,21 @@ def only_learned() -> None:
     print(f"wrote the learned predictor and service sections of {out}")
 
 
+def only_goal() -> None:
+    """``run_bench.py goal``: plan the 300 m block with iterative + learned alone (the issue's
+    10-minute goal) and update that section of results.json, keeping the others."""
+    out = REPO / "bench" / "results.json"
+    results = json.loads(out.read_text()) if out.exists() else {}
+    results["planner_goal_machine"] = machine()
+    print(json.dumps(bench_planners.run_goal(results), indent=2))
+    out.write_text(json.dumps(results, indent=2))
+    print(f"wrote the planner_goal section of {out}")
+
+
 if __name__ == "__main__":
     import sys
 
-    sections = {"planners": only_planners, "learned": only_learned}
+    sections = {"planners": only_planners, "learned": only_learned, "goal": only_goal}
     if sys.argv[1:] and sys.argv[1] not in sections:
         sys.exit(f"usage: run_bench.py [{' | '.join(sections)}]")
     sections[sys.argv[1]]() if sys.argv[1:] else main()
