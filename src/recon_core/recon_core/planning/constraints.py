@@ -169,6 +169,11 @@ class ProximityIndex:
         return near
 
 
+EDGE_SHIFT_M = np.array([1.3e-4, 0.7e-4, 0.0])
+"""Horizontal shift of the two rays of :meth:`SafetyChecker.inside` (m): off every round
+coordinate, far below any clearance that matters."""
+
+
 class SafetyChecker:
     """Clearance, inside-the-proxy, altitude-band and geofence tests against one proxy."""
 
@@ -240,16 +245,27 @@ class SafetyChecker:
 
     def inside(self, positions: np.ndarray) -> np.ndarray:
         """True where a position is enclosed: the first surface straight above it is seen from
-        its back (under a roof) or the first surface below is hit from behind (under ground)."""
+        its back (under a roof) or the first surface below is hit from behind (under ground).
+
+        Each vertical ray is cast twice, from the position shifted by ``EDGE_SHIFT_M`` to
+        either side, and both must agree: a ray along a roof's edge can slip between its
+        triangles and meet the building's floor from behind (Embree's non-watertight test; it
+        happened on an AMD EPYC CPU above a tower's edge and not on the Intel build machine)."""
         positions = np.asarray(positions, dtype=float).reshape(-1, 3)
         if len(positions) == 0:
             return np.zeros(0, dtype=bool)
         normals = self.mesh.face_normals
         enclosed = np.zeros(len(positions), dtype=bool)
         for direction in ([0.0, 0.0, 1.0], [0.0, 0.0, -1.0]):
-            face, _ = self.caster.first_hit(positions, np.tile(direction, (len(positions), 1)))
-            hit = face >= 0
-            enclosed[hit] |= normals[face[hit]] @ np.asarray(direction) > 0
+            rays = np.tile(direction, (len(positions), 1))
+            both = np.ones(len(positions), dtype=bool)
+            for side in (1.0, -1.0):
+                face, _ = self.caster.first_hit(positions + side * EDGE_SHIFT_M, rays)
+                hit = face >= 0
+                from_behind = np.zeros(len(positions), dtype=bool)
+                from_behind[hit] = normals[face[hit]] @ np.asarray(direction) > 0
+                both &= from_behind
+            enclosed |= both
         return enclosed
 
     def unsafe_legs(self, positions: np.ndarray, constraints: FlightConstraints,
