@@ -65,8 +65,9 @@ def evaluation_rates(context: PlanningContext, predictor: str, views: int = 200,
 
 def plan_once(context: PlanningContext, planner: str, predictor: str, block: float,
               limit: float = TIME_LIMIT_S) -> dict:
-    """One planning run; ``iterations`` is the last iteration the planner reported, and
-    ``stopped_by_limit`` whether it ran to its time limit rather than ending by its own rule."""
+    """One planning run. ``last_reported_iteration`` is the iteration of the final progress
+    report, the pipeline's, one after the planner's last (the iterative planner reports its
+    grid start as iteration 1); ``stopped_by_limit``: the run reached its time limit."""
     constraints = FlightConstraints(min_altitude=20.0, max_altitude=120.0,
                                     max_images=0 if planner == "oblique" else MAX_IMAGES[block])
     request = PlanRequest(camera=CAMERA, planner=planner, predictor=predictor,
@@ -76,7 +77,8 @@ def plan_once(context: PlanningContext, planner: str, predictor: str, block: flo
     started = time.perf_counter()
     result = plan_acquisition(context, request, progress)
     seconds = time.perf_counter() - started
-    return {"seconds": seconds, "views": len(result.views), "iterations": progress.last_iteration,
+    return {"seconds": seconds, "views": len(result.views),
+            "last_reported_iteration": progress.last_iteration,
             "stopped_by_limit": planner != "oblique" and seconds >= limit,
             "mean": result.mean_reconstructability, "p10": result.p10_reconstructability,
             "path_length_m": result.path_length_m, "flight_time_s": result.flight_time_s,

@@ -129,6 +129,29 @@ def test_iterative_beats_smith_at_equal_budget(small):
     assert iterative.p10_reconstructability > smith.p10_reconstructability
 
 
+def test_iterative_meets_the_image_budget_within_its_time_limit(small, monkeypatch):
+    """Cutting an iteration back to the image budget takes the planner's deadline, so that
+    once the time is up the excess goes in one step (as zhou2020's): without it, one
+    iteration of industrial_0's Inter plan with the learned predictor ran 100 s past a 150 s
+    limit, recomputing the redundancy of every view."""
+    from recon_core.planning import iterative_planner
+
+    calls = []
+
+    def spy(evaluator, threshold, max_views, check_canceled, budget=None, **kwargs):
+        calls.append((max_views, budget))
+        return eliminate(evaluator, threshold, max_views, check_canceled, budget, **kwargs)
+
+    eliminate = iterative_planner.eliminate_redundant
+    monkeypatch.setattr(iterative_planner, "eliminate_redundant", spy)
+    result, _ = plan(small, "iterative", FlightConstraints(min_altitude=5.0, max_altitude=80.0,
+                                                           max_images=25), time_limit_s=600.0)
+    assert len(result.views) <= 25
+    to_budget = [budget for max_views, budget in calls if max_views]
+    assert to_budget, "no iteration went over the image budget: the test does not test it"
+    assert all(budget is not None and budget.deadline < float("inf") for budget in to_budget)
+
+
 def test_smith_fills_its_image_budget_with_a_denser_initial_grid(small):
     constraints = FlightConstraints(min_altitude=5.0, max_altitude=80.0, max_images=40)
     filled, _ = plan(small, "smith2018", constraints, max_sweeps=0)
@@ -216,6 +239,20 @@ def test_a_leg_no_order_avoids_gets_a_climb_over(downtown):
     assert entry.name == "oblique" and climbs == 2 and len(ordered) == 4
     assert np.all(ordered.positions[1:3, 2] >= 51.0 + 5.0)
     assert validate_mission(ordered, MissionLimits(constraints), SafetyChecker(downtown.mesh)) == []
+
+
+def test_positions_above_a_roofs_edges_are_not_inside_and_those_in_a_tower_are(downtown):
+    """Rays straight down along a roof's edges and corners may slip between its triangles; the
+    enclosure test must not call those positions inside the tower (on an AMD EPYC CPU one
+    ray above the edge at y = 8 met the tower's floor from behind, and the climb over it was
+    refused)."""
+    edge = np.linspace(-8.0, 8.0, 17)
+    above = np.array([[x, y, 57.0] for x in edge for y in (-8.0, 8.0)]
+                     + [[x, y, 57.0] for y in edge for x in (-8.0, 8.0)])
+    assert not downtown.safety.inside(above).any()
+    within = np.array([[x, y, z] for x in (-7.5, 0.0, 7.9) for y in (-7.9, 0.0, 7.5)
+                       for z in (2.0, 30.0, 50.9)])
+    assert downtown.safety.inside(within).all()
 
 
 # A courtyard closed by four 50 m walls: a view inside it at 20 m has no way out under a 45 m

@@ -285,7 +285,7 @@ def plan_iterative(context: PlanningContext, request: PlanRequest, config: Itera
                             slots=movable(evaluator.views_seeing(touched)))
         if constraints.max_images and len(evaluator) > constraints.max_images:
             eliminate_redundant(evaluator, target, constraints.max_images,
-                                progress.check_canceled, slots=movable(evaluator.slots))
+                                progress.check_canceled, budget, slots=movable(evaluator.slots))
         if config.adjust_evaluations:
             alive = set(evaluator.slots)
             drawn = np.zeros(len(evaluator.points), dtype=bool)
