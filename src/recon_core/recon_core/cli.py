@@ -138,7 +138,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
              "views": len(result.views), "proposed": result.proposed,
              "dropped_unsafe": result.dropped_unsafe, "climb_views": result.climb_views,
              "path_length_m": result.path_length_m, "flight_time_s": result.flight_time_s,
-             "planning_time_s": result.planning_time_s,
+             "planning_time_s": result.planning_time_s, "points_scored": result.points_scored,
              "mean_reconstructability": result.mean_reconstructability,
              "p10_reconstructability": result.p10_reconstructability}
     # Written next to the destination and moved in whole: no partial output looks complete.
@@ -359,7 +359,7 @@ def cmd_eval_planner(args: argparse.Namespace) -> int:
         scene=scene_spec(args.scene, size_m=args.size, crop_size=args.crop_size), proxy=args.proxy,
         planners=tuple(args.planners), predictors=tuple(args.predictors), max_images=args.max_images,
         altitude=args.altitude, grid_overlap=args.grid_overlap, planning_time_s=args.time_limit,
-        planner_parameters=planner_assignments(args.param))
+        planning_work_points=args.work_limit, planner_parameters=planner_assignments(args.param))
     config.sim.image_width, config.sim.image_height = args.image_width, args.image_height
     report = evaluate_planners(config, args.out)
     for run in report["runs"]:
@@ -521,8 +521,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     train_parser = commands.add_parser("train", help="train the learned predictor (both phases)")
     train_parser.add_argument("--config", required=True,
-                              help='a preset (tiny, default; images_tiny, images_default: the image branch) '
-                                   'or JSON {"preset": NAME, ...fields}')
+                              help='a preset (tiny, default, default_monotone, paper; images_tiny, '
+                                   'images_default: the image branch) or JSON {"preset": NAME, ...fields}')
     train_parser.add_argument("--dataset", type=Path, default=None, help="overrides the config's")
     train_parser.add_argument("--out", type=Path, default=None, help="overrides the config's")
     train_parser.add_argument("--no-resume", action="store_true",
@@ -563,6 +563,9 @@ def build_parser() -> argparse.ArgumentParser:
                               help="front and side overlap of the oblique grid baseline")
     eval_planner.add_argument("--time-limit", type=float, default=0.0,
                               help="planning time limit of each optimising planner (s; 0 = none)")
+    eval_planner.add_argument("--work-limit", type=int, default=0, metavar="POINTS",
+                              help="planning work limit of each optimising planner: points its "
+                                   "predictor scores (0 = none; repeatable, unlike --time-limit)")
     eval_planner.add_argument("--image-width", type=int, default=640)
     eval_planner.add_argument("--image-height", type=int, default=480)
     eval_planner.add_argument("--param", action="append", default=[], metavar="PLANNER.NAME=VALUE",

@@ -149,3 +149,25 @@ def test_the_shipped_model_loads_and_rewards_more_and_better_spread_views():
         result = engine.predict("learned", None, None, views)
         values[name] = float(np.median(result.values[result.visible_views > 0]))
     assert values["sixteen around"] > values["one grazing view"] + 0.2, values
+
+
+def test_a_named_training_preset_makes_the_shipped_models_settings():
+    """`recon train --config NAME` retrains what ships (scripts/retrain names the presets): the
+    shipped weights' recorded config is one preset's, up to where it ran (out, dataset,
+    threads, device). Fails when a preset drifts from the committed model."""
+    import dataclasses
+    import json
+
+    from recon_core.learning.config import PRESETS, TrainConfig, config_from_dict
+    from recon_core.prediction.models import SHIPPED_WEIGHTS
+
+    where_it_ran = ("out", "dataset", "threads", "device")
+
+    def settings(config):
+        data = dataclasses.asdict(config)
+        return {k: v for k, v in json.loads(json.dumps(data)).items() if k not in where_it_ran}
+
+    shipped = settings(config_from_dict(json.loads(learned.load_weights(SHIPPED_WEIGHTS).training["config"])))
+    matching = [name for name, make in PRESETS.items()
+                if isinstance(preset := make(), TrainConfig) and settings(preset) == shipped]
+    assert matching, f"no preset has the shipped settings {shipped}"

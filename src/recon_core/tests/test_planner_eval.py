@@ -107,15 +107,17 @@ def test_percentiles_are_nearest_rank_and_none_beyond_the_search():
     assert planner_eval._percentiles(values) == {"70": 70.0, "80": 80.0, "90": None, "95": None}
 
 
-def test_each_run_asks_for_the_budget_and_time_limit_its_planner_takes():
+def test_each_run_asks_for_the_budget_and_the_limits_its_planner_takes():
     from recon_core.planning.pipeline import planner_config
 
     config = planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), max_images=80,
-                                            planning_time_s=90.0, grid_overlap=0.6)
+                                            planning_time_s=90.0, planning_work_points=5000,
+                                            grid_overlap=0.6)
     for planner in ("smith2018", "zhou2020", "iterative"):
         request = planner_eval.plan_request(config, planner, "smith")
         assert request.constraints.max_images == 80
         assert planner_config(request).time_limit_s == 90.0
+        assert planner_config(request).work_limit_points == 5000
     grid = planner_eval.plan_request(config, "oblique", "smith")
     assert grid.constraints.max_images == 0   # a fixed pattern is not trimmed to the budget
     assert planner_config(grid).front_overlap == planner_config(grid).side_overlap == 0.6

@@ -152,6 +152,32 @@ def test_iterative_meets_the_image_budget_within_its_time_limit(small, monkeypat
     assert all(budget is not None and budget.deadline < float("inf") for budget in to_budget)
 
 
+@pytest.mark.parametrize("planner", ["smith2018", "zhou2020", "iterative"])
+def test_a_work_limit_stops_the_search_early_and_at_the_same_plan_every_time(small, planner,
+                                                                             monkeypatch):
+    """work_limit_points counts the points the predictor scores, not seconds, so a limited
+    search is cut short (less work than unlimited, a different plan) and repeats exactly,
+    which a time limit on a loaded machine does not. The result reports the work."""
+    made = []
+
+    def recording(predictor, camera):
+        made.append(make(predictor, camera))
+        return made[-1]
+
+    make = small.evaluator
+    monkeypatch.setattr(small, "evaluator", recording)
+    # iterative without an image budget: no grid start, its work is all in the iterations
+    budget = 0 if planner == "iterative" else 25
+    constraints = FlightConstraints(min_altitude=5.0, max_altitude=80.0, max_images=budget)
+    full, _ = plan(small, planner, constraints)
+    assert full.points_scored == made[0].points_predicted > 0  # the planner's own evaluator
+    limit = full.points_scored // 4
+    limited = [plan(small, planner, constraints, work_limit_points=limit)[0] for _ in range(2)]
+    assert limited[0].points_scored < full.points_scored
+    assert not np.array_equal(limited[0].views.positions, full.views.positions)
+    np.testing.assert_array_equal(limited[0].views.positions, limited[1].views.positions)
+
+
 def test_smith_fills_its_image_budget_with_a_denser_initial_grid(small):
     constraints = FlightConstraints(min_altitude=5.0, max_altitude=80.0, max_images=40)
     filled, _ = plan(small, "smith2018", constraints, max_sweeps=0)

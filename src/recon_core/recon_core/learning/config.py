@@ -77,8 +77,22 @@ def _tiny() -> TrainConfig:
 
 
 def _default() -> TrainConfig:
-    """The shipped model: the default dataset, the paper-sized network."""
-    return TrainConfig()
+    """The shipped model's settings: half the paper's width and 24 short epochs, which train
+    in under an hour on 2 cores (README, learned predictor, deviations)."""
+    return TrainConfig(network=NetworkConfig(width=128, feedforward=256), phase1_epochs=6,
+                       phase2_epochs=18, max_points_per_epoch=40_000,
+                       max_validation_points=50_000, batch_size=128, learning_rate=5e-4)
+
+
+def _default_monotone() -> TrainConfig:
+    """``default`` with the penalty on predictions that rise when views are taken away, the
+    variant compared with it when retraining (scripts/retrain)."""
+    return dataclasses.replace(_default(), out="out/train_default_monotone", monotone_weight=1.0)
+
+
+def _paper() -> TrainConfig:
+    """The paper's network sizes and 30 epochs per phase: a GPU's run, days on 2 cores."""
+    return TrainConfig(out="out/train_paper")
 
 
 def _images_default():
@@ -99,7 +113,8 @@ def _images_tiny():
 
 
 PRESETS: dict[str, Callable[[], object]] = {"tiny": _tiny, "default": _default,
-                                            "images_tiny": _images_tiny,
+                                            "default_monotone": _default_monotone,
+                                            "paper": _paper, "images_tiny": _images_tiny,
                                             "images_default": _images_default}
 """The spatial network's runs (TrainConfig) and the image branch's (ImageTrainConfig)."""
 

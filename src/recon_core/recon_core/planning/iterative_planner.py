@@ -53,7 +53,6 @@ the rest is returned.
 from __future__ import annotations
 
 import dataclasses
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -116,6 +115,10 @@ class IterativeConfig:
     points. With the learned predictor, scoring all made the adjustment 85 % of a plan's time."""
     time_limit_s: float = 0.0
     """Wall-clock limit (s); no new iteration starts after it. 0 = none."""
+    work_limit_points: int = 0
+    """Work limit of the search: points the predictor scores (a point counts once each time it
+    is scored); no new step starts after it. 0 = none. Unlike the time limit it gives the same
+    plan on any machine under any load, so comparisons that must repeat use it."""
     seed: int = 0
     """Random seed of the point and candidate sampling (plans are repeatable)."""
     stereo_partners: int = 2
@@ -143,8 +146,9 @@ class IterativeConfig:
             raise ValueError("views_per_point cannot exceed candidates_per_point")
         if not 0 < self.min_view_distance <= self.max_view_distance:
             raise ValueError("need 0 < min_view_distance <= max_view_distance")
-        if min(self.target, self.time_limit_s, self.adjust_evaluations) < 0:
-            raise ValueError("target, time_limit_s and adjust_evaluations must be >= 0")
+        if min(self.target, self.time_limit_s, self.adjust_evaluations, self.work_limit_points) < 0:
+            raise ValueError("target, time_limit_s, adjust_evaluations and work_limit_points must "
+                             "be >= 0")
         if self.adjust_step_m <= 0 or self.adjust_step_deg <= 0:
             raise ValueError("adjust_step_m and adjust_step_deg must be positive")
         if self.stereo_partners < 0 or not 0 < self.partner_angle_deg < 90:
@@ -249,8 +253,7 @@ def plan_iterative(context: PlanningContext, request: PlanRequest, config: Itera
     neighbour_index = neighbour_index.reshape(len(evaluator.points), -1)
     settings = AdjustSettings(config.adjust_step_m, config.adjust_step_deg,
                               config.adjust_evaluations, target, min_gain=0.01)
-    deadline = time.monotonic() + config.time_limit_s if config.time_limit_s else float("inf")
-    budget = Budget(deadline)
+    budget = Budget.starting_now(config.time_limit_s, evaluator, config.work_limit_points)
     flown = len(evaluator.add(poses_of(request.flown)))  # slots 0 .. flown-1, never edited
 
     def movable(slots) -> list[int]:

@@ -43,12 +43,27 @@ def capped_gain(edit: Edit, evaluator: IncrementalEvaluator, cap: float) -> floa
 
 @dataclass
 class Budget:
-    """When an optimisation step must stop: a wall-clock deadline and a cancel check."""
+    """When an optimisation step must stop: a wall-clock deadline or a work limit, whichever
+    comes first."""
 
     deadline: float = float("inf")
     """time.monotonic() after which no new work starts."""
+    evaluator: IncrementalEvaluator | None = None
+    """The evaluator whose ``points_predicted`` the work limit counts."""
+    points_limit: int = 0
+    """``evaluator.points_predicted`` at which no new work starts; 0 = no work limit."""
+
+    @classmethod
+    def starting_now(cls, time_limit_s: float, evaluator: IncrementalEvaluator,
+                     work_limit_points: int) -> Budget:
+        """``time_limit_s`` from now and ``work_limit_points`` more scored points (0 = none)."""
+        deadline = time.monotonic() + time_limit_s if time_limit_s else float("inf")
+        limit = evaluator.points_predicted + work_limit_points if work_limit_points else 0
+        return cls(deadline, evaluator, limit)
 
     def expired(self) -> bool:
+        if self.points_limit and self.evaluator.points_predicted >= self.points_limit:
+            return True
         return time.monotonic() > self.deadline
 
 

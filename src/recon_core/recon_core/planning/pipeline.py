@@ -125,6 +125,8 @@ class Progress:
         self._report = report
         self._canceled = canceled
         self.last_iteration = 0
+        self.points_scored = 0
+        """The planner's evaluator's ``points_predicted`` at its last report_values."""
 
     def report(self, iteration: int, num_views: int, mean: float = 0.0, p10: float = 0.0) -> None:
         self.last_iteration = iteration
@@ -132,6 +134,7 @@ class Progress:
             self._report(iteration, num_views, mean, p10)
 
     def report_values(self, iteration: int, evaluator: IncrementalEvaluator) -> None:
+        self.points_scored = evaluator.points_predicted
         values = evaluator.values
         self.report(iteration, len(evaluator), float(values.mean()),
                     float(np.percentile(values, 10)))
@@ -208,6 +211,9 @@ class PlanResult:
     """Viewpoints added above two views whose straight leg would pass a building."""
     values: np.ndarray | None = None
     """Predicted reconstructability of each sample point for the plan (None without samples)."""
+    points_scored: int = 0
+    """Points the planner's predictor scored by its last progress report: the work a
+    ``work_limit_points`` bounds (0 for planners that score nothing, as the grid)."""
 
     @property
     def mean_reconstructability(self) -> float:
@@ -453,7 +459,7 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
     values = score_views(context, request, ordered, progress)
     result = PlanResult(ordered, path, length, flight_time, len(proposal),
                         int(len(proposal) - report.ok.sum()) + unreachable,
-                        time.perf_counter() - started, climbs, values)
+                        time.perf_counter() - started, climbs, values, progress.points_scored)
     progress.report(progress.last_iteration + 1, len(ordered), result.mean_reconstructability,
                     result.p10_reconstructability)
     return result

@@ -5,7 +5,6 @@ reconstructability of the points it affects rises. Guided by any registered pred
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,14 +49,20 @@ class Smith2018Config:
     """Smallest rise of the objective that counts as an improvement."""
     time_limit_s: float = 0.0
     """Wall-clock limit of the search (s); 0 = none."""
+    work_limit_points: int = 0
+    """Work limit of the search: points the predictor scores (a point counts once each time it
+    is scored); no new step starts after it. 0 = none. Unlike the time limit it gives the same
+    plan on any machine under any load, so comparisons that must repeat use it."""
 
     def validate(self) -> None:
         if not 0.0 <= self.initial_overlap < 1.0:
             raise ValueError(f"initial_overlap must be in [0, 1), got {self.initial_overlap}")
         if self.step_m <= 0 or self.step_deg <= 0 or self.evaluations_per_view < 1:
             raise ValueError("step_m, step_deg and evaluations_per_view must be positive")
-        if min(self.max_sweeps, self.time_limit_s, self.target, self.sample_points) < 0:
-            raise ValueError("max_sweeps, time_limit_s, target and sample_points must be >= 0")
+        if min(self.max_sweeps, self.time_limit_s, self.target, self.sample_points,
+               self.work_limit_points) < 0:
+            raise ValueError("max_sweeps, time_limit_s, target, sample_points and "
+                             "work_limit_points must be >= 0")
 
 
 def safe_height(context: PlanningContext, constraints: FlightConstraints, above_m: float = 10.0
@@ -116,8 +121,8 @@ def plan_smith2018(context: PlanningContext, request: PlanRequest, config: Smith
     settings = AdjustSettings(config.step_m, config.step_deg, config.evaluations_per_view,
                               target_for(request.predictor, config.target), config.min_gain,
                               config.sample_points)
-    deadline = time.monotonic() + config.time_limit_s if config.time_limit_s else float("inf")
+    budget = Budget.starting_now(config.time_limit_s, evaluator, config.work_limit_points)
     adjust_views(evaluator, slots, settings, context.safety, constraints,
-                 progress.check_canceled, config.max_sweeps, Budget(deadline),
+                 progress.check_canceled, config.max_sweeps, budget,
                  on_sweep=lambda sweep: progress.report_values(1 + sweep, evaluator))
     return evaluator.view_set()

@@ -5,7 +5,6 @@ affected point stays above the threshold. Guided by any registered predictor."""
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,12 +34,19 @@ class Zhou2020Config:
     """Threshold every point must keep when a view is removed; 0 = the predictor's default."""
     time_limit_s: float = 0.0
     """Wall-clock limit of the elimination (s); 0 = none (the image budget is still met)."""
+    work_limit_points: int = 0
+    """Work limit of the elimination: points the predictor scores (a point counts once each
+    time it is scored); no new step starts after it (the image budget is still met). 0 = none.
+    Unlike the time limit it gives the same plan on any machine under any load, so
+    comparisons that must repeat use it."""
 
     def validate(self) -> None:
         if self.view_distance <= 0 or self.push_step_m <= 0:
             raise ValueError("view_distance and push_step_m must be positive")
-        if min(self.init_spacing, self.max_push_m, self.target, self.time_limit_s) < 0:
-            raise ValueError("init_spacing, max_push_m, target and time_limit_s must be >= 0")
+        if min(self.init_spacing, self.max_push_m, self.target, self.time_limit_s,
+               self.work_limit_points) < 0:
+            raise ValueError("init_spacing, max_push_m, target, time_limit_s and "
+                             "work_limit_points must be >= 0")
 
 
 def thin_points(points: np.ndarray, spacing: float) -> np.ndarray:
@@ -98,8 +104,8 @@ def plan_zhou2020(context: PlanningContext, request: PlanRequest, config: Zhou20
     progress.check_canceled()
     evaluator.add(poses)
     progress.report_values(1, evaluator)
-    deadline = time.monotonic() + config.time_limit_s if config.time_limit_s else float("inf")
+    budget = Budget.starting_now(config.time_limit_s, evaluator, config.work_limit_points)
     eliminate_redundant(evaluator, target_for(request.predictor, config.target),
-                        constraints.max_images, progress.check_canceled, Budget(deadline))
+                        constraints.max_images, progress.check_canceled, budget)
     progress.report_values(2, evaluator)
     return evaluator.view_set()

@@ -67,6 +67,9 @@ class PlannerEvalConfig:
     planning_time_s: float = 0.0
     """Wall-clock limit of each optimising planner's search (its ``time_limit_s``; 0 = none),
     so that planners are also compared at equal planning time."""
+    planning_work_points: int = 0
+    """Work limit of each optimising planner's search (its ``work_limit_points``: points the
+    predictor scores; 0 = none): unlike the time limit, the same plans on any machine and load."""
     altitude: float = 60.0
     """Flight altitude of the oblique grid and the planners' nadir start (m above ground)."""
     grid_overlap: float = 0.7
@@ -103,6 +106,8 @@ class PlannerEvalConfig:
             raise ValueError(f"unknown proxy level {self.proxy!r}; known: fine, inter, coarse, box")
         if not self.planning_time_s >= 0.0:
             raise ValueError(f"the planning time limit must be >= 0, not {self.planning_time_s}")
+        if self.planning_work_points < 0:
+            raise ValueError(f"the planning work limit must be >= 0, not {self.planning_work_points}")
         if not 0.0 <= self.grid_overlap < 1.0:
             raise ValueError(f"grid overlap must be in [0, 1), not {self.grid_overlap}")
         if not self.planners or not self.predictors:
@@ -158,13 +163,13 @@ def _percentiles(distances: np.ndarray) -> dict[str, float | None]:
 
 
 def plan_request(config: PlannerEvalConfig, planner: str, predictor: str) -> PlanRequest:
-    """What each run asks its planner for: the budget, the planning time limit (optimising
-    planners), the oblique grid's altitude and overlap."""
+    """What each run asks its planner for: the budget, the planning time and work limits
+    (optimising planners), the oblique grid's altitude and overlap."""
     constraints = FlightConstraints(config.min_altitude, config.max_altitude, config.min_distance_m,
                                     config.max_images if PLANNERS[planner].fits_budget else 0)
-    limited = config.planning_time_s and any(f.name == "time_limit_s" for f in
-                                             dataclasses.fields(PLANNERS[planner].config_type))
-    parameters = {"time_limit_s": config.planning_time_s} if limited else {}
+    fields = {f.name for f in dataclasses.fields(PLANNERS[planner].config_type)}
+    limits = {"time_limit_s": config.planning_time_s, "work_limit_points": config.planning_work_points}
+    parameters = {name: value for name, value in limits.items() if value and name in fields}
     return PlanRequest(camera=config.sim.camera, planner=planner, predictor=predictor,
                        constraints=constraints,
                        parameters={**parameters, **config.planner_parameters.get(planner, {})},
@@ -203,6 +208,7 @@ def run_one(out: Path, config: PlannerEvalConfig, scene, proxy: trimesh.Trimesh,
         plan_stats = {"planned_images": len(plan.views), "unsafe_views": int(unsafe_views.sum()),
                       "unsafe_legs": unsafe_legs, "flight_time_s": plan.flight_time_s,
                       "path_length_m": plan.path_length_m, "planning_time_s": planning_time,
+                      "points_scored": plan.points_scored,
                       "predicted_mean": plan.mean_reconstructability}
         (directory / "plan.json").write_text(json.dumps(plan_stats, indent=1))
         save_views(directory / "recorded.json", recorded_poses(flown, scene.name, name, config.sim),
