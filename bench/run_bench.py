@@ -225,6 +225,20 @@ def only_learned() -> None:
     print(f"wrote the learned predictor and service sections of {out}")
 
 
+def only_visibility() -> None:
+    """``run_bench.py visibility``: rerun the visibility section alone (seconds) and update it
+    in results.json, keeping the others."""
+    out = REPO / "bench" / "results.json"
+    results = json.loads(out.read_text()) if out.exists() else {}
+    results["visibility_machine"] = machine()
+    scene = load_scene(DEN_HAAG, crop_size=300.0)
+    results["visibility"] = bench_visibility(scene, CameraModel.from_hfov(800, 600, 70.0),
+                                             RayCaster(scene.mesh), VisibilityConfig(max_range=120.0))
+    out.write_text(json.dumps(results, indent=2))
+    print(json.dumps(results["visibility"], indent=2))
+    print(f"wrote the visibility section of {out}")
+
+
 def only_goal() -> None:
     """``run_bench.py goal``: plan the 300 m block with iterative + learned alone (the issue's
     10-minute goal) and update that section of results.json, keeping the others."""
@@ -239,7 +253,8 @@ def only_goal() -> None:
 if __name__ == "__main__":
     import sys
 
-    sections = {"planners": only_planners, "learned": only_learned, "goal": only_goal}
+    sections = {"planners": only_planners, "learned": only_learned, "goal": only_goal,
+                "visibility": only_visibility}
     if sys.argv[1:] and sys.argv[1] not in sections:
         sys.exit(f"usage: run_bench.py [{' | '.join(sections)}]")
     sections[sys.argv[1]]() if sys.argv[1:] else main()

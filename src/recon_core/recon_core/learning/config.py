@@ -76,6 +76,11 @@ def _tiny() -> TrainConfig:
                        batch_size=64)
 
 
+def _tiny_monotone() -> TrainConfig:
+    """``tiny`` with the monotone penalty: a second candidate for trying scripts/retrain."""
+    return dataclasses.replace(_tiny(), out="out/train_tiny_monotone", monotone_weight=1.0)
+
+
 def _default() -> TrainConfig:
     """The shipped model's settings: half the paper's width and 24 short epochs, which train
     in under an hour on 2 cores (README, learned predictor, deviations)."""
@@ -88,6 +93,14 @@ def _default_monotone() -> TrainConfig:
     """``default`` with the penalty on predictions that rise when views are taken away, the
     variant compared with it when retraining (scripts/retrain)."""
     return dataclasses.replace(_default(), out="out/train_default_monotone", monotone_weight=1.0)
+
+
+def _long_monotone() -> TrainConfig:
+    """``default_monotone`` trained eight times as many points (twice the epochs, each twice
+    as long; the shipped run saw 0.6 passes of the training points and phase 1 was still
+    improving): about 1.5 h on 2 cores."""
+    return dataclasses.replace(_default_monotone(), out="out/train_long_monotone",
+                               phase1_epochs=12, phase2_epochs=36, max_points_per_epoch=80_000)
 
 
 def _paper() -> TrainConfig:
@@ -112,9 +125,11 @@ def _images_tiny():
                             pretrain_steps=20, epochs=2, max_points_per_file=500)
 
 
-PRESETS: dict[str, Callable[[], object]] = {"tiny": _tiny, "default": _default,
+PRESETS: dict[str, Callable[[], object]] = {"tiny": _tiny, "tiny_monotone": _tiny_monotone,
+                                            "default": _default,
                                             "default_monotone": _default_monotone,
-                                            "paper": _paper, "images_tiny": _images_tiny,
+                                            "long_monotone": _long_monotone, "paper": _paper,
+                                            "images_tiny": _images_tiny,
                                             "images_default": _images_default}
 """The spatial network's runs (TrainConfig) and the image branch's (ImageTrainConfig)."""
 
