@@ -121,3 +121,33 @@ def test_each_run_asks_for_the_budget_and_the_limits_its_planner_takes():
     grid = planner_eval.plan_request(config, "oblique", "smith")
     assert grid.constraints.max_images == 0   # a fixed pattern is not trimmed to the budget
     assert planner_config(grid).front_overlap == planner_config(grid).side_overlap == 0.6
+
+
+def test_a_rerun_with_other_settings_or_weights_is_refused(tmp_path, monkeypatch):
+    """Runs are resumed by folder, so a table rerun with another work limit, or after the
+    learned weights changed, must not keep the old runs as if they were new ones."""
+    from recon_core.prediction import models
+
+    weights = tmp_path / "learned.pt"
+    weights.write_bytes(b"first weights")
+    monkeypatch.setattr(models, "SHIPPED_WEIGHTS", weights)
+    monkeypatch.setattr(models, "SHIPPED_IMAGE_WEIGHTS", tmp_path / "absent.pt")
+    out = tmp_path / "table"
+    config = planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), predictors=("smith",),
+                                            planning_work_points=1000)
+    planner_eval.check_settings(out, config)
+    (out / "runs").mkdir()
+    planner_eval.check_settings(out, config)  # the same settings resume
+    # more planners or predictors resume too, and the weights they use are recorded
+    with_learned = dataclasses.replace(config, predictors=("smith", "learned"))
+    planner_eval.check_settings(out, with_learned)
+    assert "learned.pt" in json.loads((out / "settings.json").read_text())["weights_sha256"]
+    with pytest.raises(ValueError, match="planning_work_points"):
+        planner_eval.check_settings(out, dataclasses.replace(config, planning_work_points=2000))
+    weights.write_bytes(b"retrained weights")
+    with pytest.raises(ValueError, match="weights_sha256"):
+        planner_eval.check_settings(out, with_learned)
+    planner_eval.check_settings(out, config)  # a smith-only rerun does not load them
+    (tmp_path / "old").joinpath("runs").mkdir(parents=True)
+    with pytest.raises(ValueError, match="no settings.json"):
+        planner_eval.check_settings(tmp_path / "old", config)

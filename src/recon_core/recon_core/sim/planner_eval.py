@@ -10,11 +10,15 @@ are. The numbers are the paper's Tables 3-8: images, flight time, accuracy and c
 
 Every run lives in ``out/runs/<planner>__<predictor>/`` and is skipped when its result.json
 exists, so an interrupted evaluation resumes; eval.json and report.md are written last.
+``out/settings.json`` records what the runs depend on (the whole configuration but the lists
+of planners and predictors, and the shipped learned weights' hashes): a rerun with other
+settings or other weights is refused, instead of mixing old runs into a new table.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import time
@@ -249,11 +253,53 @@ def score_flight(directory: Path, scene, truth_samples: np.ndarray, sim: SimConf
             "georeferencing": alignment.as_dict(), "gsd_m": flight_gsd(views, scene.ground_z)}
 
 
+def run_settings(config: PlannerEvalConfig) -> dict:
+    """What a table's runs depend on: the configuration less its planner and predictor lists
+    (a rerun may add some), and the sha256 of each shipped learned weights file a learned
+    predictor would load."""
+    from recon_core.prediction.models import SHIPPED_IMAGE_WEIGHTS, SHIPPED_WEIGHTS
+
+    settings = json.loads(json.dumps(dataclasses.asdict(config), default=str))
+    settings.pop("planners")
+    settings.pop("predictors")
+    if any(name.startswith("learned") for name in config.predictors):
+        settings["weights_sha256"] = {
+            path.name: hashlib.sha256(path.read_bytes()).hexdigest()
+            for path in (SHIPPED_WEIGHTS, SHIPPED_IMAGE_WEIGHTS) if path.is_file()}
+    return settings
+
+
+def check_settings(out: Path, config: PlannerEvalConfig) -> None:
+    """Record the settings in ``out``/settings.json, or refuse (ValueError) when the runs
+    there were made with others; weights the earlier runs did not use may be added."""
+    path = Path(out) / "settings.json"
+    settings = run_settings(config)
+    weights = settings.pop("weights_sha256", {})
+    if path.exists():
+        recorded = json.loads(path.read_text())
+        recorded_weights = recorded.pop("weights_sha256", {})
+        differing = sorted(key for key in set(recorded) | set(settings)
+                           if recorded.get(key) != settings.get(key))
+        if any(recorded_weights.get(name, digest) != digest for name, digest in weights.items()):
+            differing.append("weights_sha256")
+        if differing:
+            raise ValueError(f"{out} holds runs made with other settings ({', '.join(differing)}); "
+                             "evaluate into another --out, or delete it to start over")
+        weights = recorded_weights | weights
+    elif (Path(out) / "runs").exists():
+        raise ValueError(f"{out} holds runs but no settings.json (made by an older version): "
+                         "evaluate into another --out, or delete it to start over")
+    if weights:
+        settings["weights_sha256"] = weights
+    Path(out).mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(settings, indent=1))
+
+
 def evaluate_planners(config: PlannerEvalConfig, out: Path) -> dict:
     """Every planner x predictor on one scene and proxy; writes eval.json, report.md and the
     error maps (PNG) in ``out``."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    check_settings(out, config)
     sim = dataclasses.replace(config.sim, scenes=[config.scene], proxy_levels=(config.proxy,))
     build_scene(out, config.scene, sim)
     scene = load_sim_scene(config.scene)
