@@ -173,6 +173,7 @@ def test_a_work_limit_stops_the_search_early_and_at_the_same_plan_every_time(sma
     assert full.points_scored == made[0].points_predicted > 0  # the planner's own evaluator
     limit = full.points_scored // 4
     limited = [plan(small, planner, constraints, work_limit_points=limit)[0] for _ in range(2)]
+    assert limited[1].points_scored == made[-2].points_predicted  # also when cut mid-sweep
     assert limited[0].points_scored < full.points_scored
     assert not np.array_equal(limited[0].views.positions, full.views.positions)
     np.testing.assert_array_equal(limited[0].views.positions, limited[1].views.positions)

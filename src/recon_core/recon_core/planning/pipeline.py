@@ -125,8 +125,12 @@ class Progress:
         self._report = report
         self._canceled = canceled
         self.last_iteration = 0
-        self.points_scored = 0
-        """The planner's evaluator's ``points_predicted`` at its last report_values."""
+        self._evaluator: IncrementalEvaluator | None = None
+
+    @property
+    def points_scored(self) -> int:
+        """Points scored so far by the evaluator the planner reports from (0 before any)."""
+        return self._evaluator.points_predicted if self._evaluator is not None else 0
 
     def report(self, iteration: int, num_views: int, mean: float = 0.0, p10: float = 0.0) -> None:
         self.last_iteration = iteration
@@ -134,7 +138,7 @@ class Progress:
             self._report(iteration, num_views, mean, p10)
 
     def report_values(self, iteration: int, evaluator: IncrementalEvaluator) -> None:
-        self.points_scored = evaluator.points_predicted
+        self._evaluator = evaluator
         values = evaluator.values
         self.report(iteration, len(evaluator), float(values.mean()),
                     float(np.percentile(values, 10)))
@@ -212,8 +216,8 @@ class PlanResult:
     values: np.ndarray | None = None
     """Predicted reconstructability of each sample point for the plan (None without samples)."""
     points_scored: int = 0
-    """Points the planner's predictor scored by its last progress report: the work a
-    ``work_limit_points`` bounds (0 for planners that score nothing, as the grid)."""
+    """Points the planner's predictor scored while planning: the work a ``work_limit_points``
+    bounds (0 for planners that score nothing, as the grid)."""
 
     @property
     def mean_reconstructability(self) -> float:
