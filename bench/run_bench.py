@@ -199,7 +199,7 @@ def only_planners() -> None:
     out = REPO / "bench" / "results.json"
     results = json.loads(out.read_text()) if out.exists() else {"machine": machine()}
     results.pop("planners", None)
-    results["planners_machine"] = machine()
+    results["planners_machine"] = results["visibility_machine"] = machine()
     scene = load_scene(DEN_HAAG, crop_size=300.0)
     results["visibility"] = bench_visibility(scene, CameraModel.from_hfov(800, 600, 70.0),
                                              RayCaster(scene.mesh), VisibilityConfig(max_range=120.0))

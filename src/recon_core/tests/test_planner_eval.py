@@ -125,7 +125,8 @@ def test_each_run_asks_for_the_budget_and_the_limits_its_planner_takes():
 
 def test_a_rerun_with_other_settings_or_weights_is_refused(tmp_path, monkeypatch):
     """Runs are resumed by folder, so a table rerun with another work limit, or after the
-    learned weights changed, must not keep the old runs as if they were new ones."""
+    learned weights changed, must not keep the old runs as if they were new ones; a rerun
+    that only adds planners or predictors, or follows an attempt that planned nothing, goes on."""
     from recon_core.prediction import models
 
     weights = tmp_path / "learned.pt"
@@ -133,21 +134,32 @@ def test_a_rerun_with_other_settings_or_weights_is_refused(tmp_path, monkeypatch
     monkeypatch.setattr(models, "SHIPPED_WEIGHTS", weights)
     monkeypatch.setattr(models, "SHIPPED_IMAGE_WEIGHTS", tmp_path / "absent.pt")
     out = tmp_path / "table"
-    config = planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), predictors=("smith",),
-                                            planning_work_points=1000)
+    config = planner_eval.PlannerEvalConfig(
+        SceneSpec("x", "residential"), planners=("smith2018", "zhou2020"), predictors=("smith",),
+        planning_work_points=1000, planner_parameters={"zhou2020": {"init_spacing": 8.0}})
     planner_eval.check_settings(out, config)
-    (out / "runs").mkdir()
+    # nothing planned yet (say the scene failed to build): other settings replace these
+    planner_eval.check_settings(out, dataclasses.replace(config, planning_work_points=3000))
+    planner_eval.check_settings(out, config)
+    (out / "runs" / "smith2018__smith").mkdir(parents=True)
+    (out / "runs" / "smith2018__smith" / "views.json").write_text("{}")
     planner_eval.check_settings(out, config)  # the same settings resume
-    # more planners or predictors resume too, and the weights they use are recorded
+    only_smith = dataclasses.replace(config, planners=("smith2018",), planner_parameters={})
+    planner_eval.check_settings(out, only_smith)  # zhou2020's parameters are not this run's
     with_learned = dataclasses.replace(config, predictors=("smith", "learned"))
     planner_eval.check_settings(out, with_learned)
     assert "learned.pt" in json.loads((out / "settings.json").read_text())["weights_sha256"]
     with pytest.raises(ValueError, match="planning_work_points"):
         planner_eval.check_settings(out, dataclasses.replace(config, planning_work_points=2000))
+    with pytest.raises(ValueError, match="planner_parameters"):
+        planner_eval.check_settings(out, dataclasses.replace(
+            config, planner_parameters={"zhou2020": {"init_spacing": 4.0}}))
     weights.write_bytes(b"retrained weights")
     with pytest.raises(ValueError, match="weights_sha256"):
         planner_eval.check_settings(out, with_learned)
     planner_eval.check_settings(out, config)  # a smith-only rerun does not load them
-    (tmp_path / "old").joinpath("runs").mkdir(parents=True)
+    old = tmp_path / "old" / "runs" / "oblique__smith"
+    old.mkdir(parents=True)
+    (old / "views.json").write_text("{}")
     with pytest.raises(ValueError, match="no settings.json"):
         planner_eval.check_settings(tmp_path / "old", config)

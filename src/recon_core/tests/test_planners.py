@@ -169,14 +169,18 @@ def test_a_work_limit_stops_the_search_early_and_at_the_same_plan_every_time(sma
     # iterative without an image budget: no grid start, its work is all in the iterations
     budget = 0 if planner == "iterative" else 25
     constraints = FlightConstraints(min_altitude=5.0, max_altitude=80.0, max_images=budget)
-    full, _ = plan(small, planner, constraints)
-    assert full.points_scored == made[0].points_predicted > 0  # the planner's own evaluator
+    def planned(**parameters):
+        first = len(made)  # the planner's evaluator is the first one its run makes
+        result, _ = plan(small, planner, constraints, **parameters)
+        assert result.points_scored == made[first].points_predicted > 0  # even if cut mid-sweep
+        return result, np.unique(result.views.positions, axis=0)  # the views, not their tour
+
+    full, full_views = planned()
     limit = full.points_scored // 4
-    limited = [plan(small, planner, constraints, work_limit_points=limit)[0] for _ in range(2)]
-    assert limited[1].points_scored == made[-2].points_predicted  # also when cut mid-sweep
-    assert limited[0].points_scored < full.points_scored
-    assert not np.array_equal(limited[0].views.positions, full.views.positions)
-    np.testing.assert_array_equal(limited[0].views.positions, limited[1].views.positions)
+    (limited, views), (_, again) = planned(work_limit_points=limit), planned(work_limit_points=limit)
+    assert limited.points_scored < full.points_scored / 2, (limited.points_scored, full.points_scored)
+    assert views.shape != full_views.shape or not np.array_equal(views, full_views)
+    np.testing.assert_array_equal(views, again)
 
 
 def test_smith_fills_its_image_budget_with_a_denser_initial_grid(small):

@@ -96,9 +96,9 @@ def _default_monotone() -> TrainConfig:
 
 
 def _long_monotone() -> TrainConfig:
-    """``default_monotone`` trained eight times as many points (twice the epochs, each twice
-    as long; the shipped run saw 0.6 passes of the training points and phase 1 was still
-    improving): about 1.5 h on 2 cores."""
+    """``default_monotone`` on four times as many points (twice the epochs, each twice as
+    long): the shipped run saw 0.6 passes of the training points and phase 1 was still
+    improving."""
     return dataclasses.replace(_default_monotone(), out="out/train_long_monotone",
                                phase1_epochs=12, phase2_epochs=36, max_points_per_epoch=80_000)
 

@@ -53,6 +53,7 @@ the rest is returned.
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -116,9 +117,10 @@ class IterativeConfig:
     time_limit_s: float = 0.0
     """Wall-clock limit (s); no new iteration starts after it. 0 = none."""
     work_limit_points: int = 0
-    """Work limit of the search: points the predictor scores (a point counts once each time it
-    is scored); no new step starts after it. 0 = none. Unlike the time limit it gives the same
-    plan on any machine under any load, so comparisons that must repeat use it."""
+    """Work limit of the search: points the predictor scores after the start's views (a
+    point counts once each time it is scored); no new step starts after it. 0 = none. Unlike
+    the time limit it does not depend on the machine or its load: the same request gives the
+    same views (their tour order comes from a time-limited solver)."""
     seed: int = 0
     """Random seed of the point and candidate sampling (plans are repeatable)."""
     stereo_partners: int = 2
@@ -253,7 +255,7 @@ def plan_iterative(context: PlanningContext, request: PlanRequest, config: Itera
     neighbour_index = neighbour_index.reshape(len(evaluator.points), -1)
     settings = AdjustSettings(config.adjust_step_m, config.adjust_step_deg,
                               config.adjust_evaluations, target, min_gain=0.01)
-    budget = Budget.starting_now(config.time_limit_s, evaluator, config.work_limit_points)
+    started = time.monotonic()
     flown = len(evaluator.add(poses_of(request.flown)))  # slots 0 .. flown-1, never edited
 
     def movable(slots) -> list[int]:
@@ -270,6 +272,9 @@ def plan_iterative(context: PlanningContext, request: PlanRequest, config: Itera
                                 context.safety, constraints, fill_budget=True)
         evaluator.add([pose_from(position, 0.0, -90.0) for position in grid.positions])
         progress.report_values(1, evaluator)
+    # the time counts from the start; the work from here, as smith2018's and zhou2020's
+    # count from their start's views
+    budget = Budget.starting_now(config.time_limit_s, evaluator, config.work_limit_points, started)
     first = progress.last_iteration + 1
     for iteration in range(first, first + config.max_iterations):
         progress.check_canceled()

@@ -53,11 +53,17 @@ class Budget:
     points_limit: int = 0
     """``evaluator.points_predicted`` at which no new work starts; 0 = no work limit."""
 
+    def __post_init__(self):
+        if self.points_limit and self.evaluator is None:
+            raise ValueError("a work limit (points_limit) needs the evaluator it counts")
+
     @classmethod
     def starting_now(cls, time_limit_s: float, evaluator: IncrementalEvaluator,
-                     work_limit_points: int) -> Budget:
-        """``time_limit_s`` from now and ``work_limit_points`` more scored points (0 = none)."""
-        deadline = time.monotonic() + time_limit_s if time_limit_s else float("inf")
+                     work_limit_points: int, started: float | None = None) -> Budget:
+        """``time_limit_s`` from ``started`` (time.monotonic(); default now) and
+        ``work_limit_points`` more scored points from now (0 = no limit)."""
+        started = time.monotonic() if started is None else started
+        deadline = started + time_limit_s if time_limit_s else float("inf")
         limit = evaluator.points_predicted + work_limit_points if work_limit_points else 0
         return cls(deadline, evaluator, limit)
 
@@ -112,7 +118,7 @@ def eliminate_redundant(evaluator: IncrementalEvaluator, threshold: float, max_v
 
     A lazy max-heap keeps the redundancies: removing a view can only lower the values of the
     points it saw, so a stale entry is an upper bound and is recomputed only when it reaches
-    the top. Once the budget's time is up, the views still over ``max_views`` go in one step,
+    the top. Once the budget is spent, the views still over ``max_views`` go in one step,
     most redundant first by the values known then (views whose redundancy was not computed
     in time go last), so a dense start meets the image budget without overrunning the time.
     """

@@ -216,8 +216,9 @@ class PlanResult:
     values: np.ndarray | None = None
     """Predicted reconstructability of each sample point for the plan (None without samples)."""
     points_scored: int = 0
-    """Points the planner's predictor scored while planning: the work a ``work_limit_points``
-    bounds (0 for planners that score nothing, as the grid)."""
+    """Points the planner's predictor scored while planning, its start's views included (a
+    ``work_limit_points`` bounds what follows the start); the trimming to the flight time and
+    the final scores are not counted. 0 for planners that score nothing, as the grid."""
 
     @property
     def mean_reconstructability(self) -> float:

@@ -50,9 +50,10 @@ class Smith2018Config:
     time_limit_s: float = 0.0
     """Wall-clock limit of the search (s); 0 = none."""
     work_limit_points: int = 0
-    """Work limit of the search: points the predictor scores (a point counts once each time it
-    is scored); no new step starts after it. 0 = none. Unlike the time limit it gives the same
-    plan on any machine under any load, so comparisons that must repeat use it."""
+    """Work limit of the search: points the predictor scores after the start's views (a
+    point counts once each time it is scored); no new step starts after it. 0 = none. Unlike
+    the time limit it does not depend on the machine or its load: the same request gives the
+    same views (their tour order comes from a time-limited solver)."""
 
     def validate(self) -> None:
         if not 0.0 <= self.initial_overlap < 1.0:

@@ -35,10 +35,11 @@ class Zhou2020Config:
     time_limit_s: float = 0.0
     """Wall-clock limit of the elimination (s); 0 = none (the image budget is still met)."""
     work_limit_points: int = 0
-    """Work limit of the elimination: points the predictor scores (a point counts once each
-    time it is scored); no new step starts after it (the image budget is still met). 0 = none.
-    Unlike the time limit it gives the same plan on any machine under any load, so
-    comparisons that must repeat use it."""
+    """Work limit of the elimination: points the predictor scores after the dense start (a
+    point counts once each time it is scored); no new step starts after it (the image budget
+    is still met). 0 = none. Unlike the time limit it does not depend on the machine or its
+    load: the same request gives the same views (their tour order comes from a time-limited
+    solver)."""
 
     def validate(self) -> None:
         if self.view_distance <= 0 or self.push_step_m <= 0:

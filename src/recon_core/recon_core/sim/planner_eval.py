@@ -137,7 +137,7 @@ def scene_spec(scene: str, size_m: float = 100.0, crop_size: float | None = None
     if path.suffix.lower() in (".json", ".jsonl") or path.exists():
         if not path.exists():
             raise ValueError(f"scene file {path} does not exist")
-        return SceneSpec(path.stem, "cityjson", path=str(path), crop_size=crop_size or size_m)
+        return SceneSpec(path.stem, "cityjson", path=str(path.resolve()), crop_size=crop_size or size_m)
     family, _, seed = scene.rpartition("_")
     if family not in FAMILIES or not seed.isdigit():
         raise ValueError(f"scene {scene!r} is neither a CityJSON file nor FAMILY_SEED with a family "
@@ -255,44 +255,50 @@ def score_flight(directory: Path, scene, truth_samples: np.ndarray, sim: SimConf
 
 def run_settings(config: PlannerEvalConfig) -> dict:
     """What a table's runs depend on: the configuration less its planner and predictor lists
-    (a rerun may add some), and the sha256 of each shipped learned weights file a learned
-    predictor would load."""
+    (a rerun may add some), each planner's parameters under its name, and the sha256 of the
+    shipped weights each learned predictor of the run loads."""
     from recon_core.prediction.models import SHIPPED_IMAGE_WEIGHTS, SHIPPED_WEIGHTS
 
     settings = json.loads(json.dumps(dataclasses.asdict(config), default=str))
     settings.pop("planners")
     settings.pop("predictors")
-    if any(name.startswith("learned") for name in config.predictors):
-        settings["weights_sha256"] = {
-            path.name: hashlib.sha256(path.read_bytes()).hexdigest()
-            for path in (SHIPPED_WEIGHTS, SHIPPED_IMAGE_WEIGHTS) if path.is_file()}
+    settings["planner_parameters"] = {planner: config.planner_parameters.get(planner, {})
+                                      for planner in config.planners}
+    loads = {"learned": (SHIPPED_WEIGHTS,), "learned_images": (SHIPPED_WEIGHTS, SHIPPED_IMAGE_WEIGHTS)}
+    files = {path for name in config.predictors for path in loads.get(name, ()) if path.is_file()}
+    settings["weights_sha256"] = {path.name: hashlib.sha256(path.read_bytes()).hexdigest()
+                                  for path in sorted(files)}
     return settings
 
 
 def check_settings(out: Path, config: PlannerEvalConfig) -> None:
-    """Record the settings in ``out``/settings.json, or refuse (ValueError) when the runs
-    there were made with others; weights the earlier runs did not use may be added."""
-    path = Path(out) / "settings.json"
+    """Record the settings in ``out``/settings.json, or refuse (ValueError) when runs there
+    were made with others. Planners and weights the earlier runs did not use may be added;
+    with no run planned yet (an attempt that failed early) the new settings replace the old."""
+    out = Path(out)
+    path = out / "settings.json"
     settings = run_settings(config)
-    weights = settings.pop("weights_sha256", {})
-    if path.exists():
+    planned = any((out / "runs").glob("*/views.json"))
+    if path.exists() and planned:
         recorded = json.loads(path.read_text())
-        recorded_weights = recorded.pop("weights_sha256", {})
         differing = sorted(key for key in set(recorded) | set(settings)
-                           if recorded.get(key) != settings.get(key))
-        if any(recorded_weights.get(name, digest) != digest for name, digest in weights.items()):
-            differing.append("weights_sha256")
+                           if key not in ("planner_parameters", "weights_sha256")
+                           and recorded.get(key) != settings.get(key))
+        for key in ("planner_parameters", "weights_sha256"):
+            old, new = recorded.get(key, {}), settings[key]
+            if any(old.get(name, value) != value for name, value in new.items()):
+                differing.append(key)
+            settings[key] = old | new
         if differing:
             raise ValueError(f"{out} holds runs made with other settings ({', '.join(differing)}); "
                              "evaluate into another --out, or delete it to start over")
-        weights = recorded_weights | weights
-    elif (Path(out) / "runs").exists():
+    elif planned:
         raise ValueError(f"{out} holds runs but no settings.json (made by an older version): "
                          "evaluate into another --out, or delete it to start over")
-    if weights:
-        settings["weights_sha256"] = weights
-    Path(out).mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(settings, indent=1))
+    out.mkdir(parents=True, exist_ok=True)
+    partial = path.with_suffix(".partial.json")
+    partial.write_text(json.dumps(settings, indent=1))
+    partial.replace(path)
 
 
 def evaluate_planners(config: PlannerEvalConfig, out: Path) -> dict:
