@@ -193,16 +193,23 @@ def main() -> None:
     print(f"wrote {out}")
 
 
+def visibility_section(results: dict) -> None:
+    """results["visibility"] on main()'s case (the 300 m block, its camera and range) and the
+    machine it ran on, for the sections that rerun it alone."""
+    results["visibility_machine"] = machine()
+    scene = load_scene(DEN_HAAG, crop_size=300.0)
+    results["visibility"] = bench_visibility(scene, CameraModel.from_hfov(800, 600, 70.0),
+                                             RayCaster(scene.mesh), VisibilityConfig(max_range=120.0))
+
+
 def only_planners() -> None:
     """``run_bench.py planners``: rerun the visibility and planner sections alone and update
     them in results.json, keeping the other sections."""
     out = REPO / "bench" / "results.json"
     results = json.loads(out.read_text()) if out.exists() else {"machine": machine()}
     results.pop("planners", None)
-    results["planners_machine"] = results["visibility_machine"] = machine()
-    scene = load_scene(DEN_HAAG, crop_size=300.0)
-    results["visibility"] = bench_visibility(scene, CameraModel.from_hfov(800, 600, 70.0),
-                                             RayCaster(scene.mesh), VisibilityConfig(max_range=120.0))
+    results["planners_machine"] = machine()
+    visibility_section(results)
 
     def save(partial: dict) -> None:
         out.write_text(json.dumps(partial, indent=2))
@@ -230,10 +237,7 @@ def only_visibility() -> None:
     in results.json, keeping the others."""
     out = REPO / "bench" / "results.json"
     results = json.loads(out.read_text()) if out.exists() else {}
-    results["visibility_machine"] = machine()
-    scene = load_scene(DEN_HAAG, crop_size=300.0)
-    results["visibility"] = bench_visibility(scene, CameraModel.from_hfov(800, 600, 70.0),
-                                             RayCaster(scene.mesh), VisibilityConfig(max_range=120.0))
+    visibility_section(results)
     out.write_text(json.dumps(results, indent=2))
     print(json.dumps(results["visibility"], indent=2))
     print(f"wrote the visibility section of {out}")
