@@ -31,13 +31,15 @@ from rcl_interfaces.msg import (
     ParameterDescriptor,
     SetParametersResult,
 )
-from rclpy.action import ActionClient, ActionServer, CancelResponse, GoalResponse
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import NavSatFix, NavSatStatus
 
+from mission_bridge_node.action_client import RecordedRequestActionClient
 from recon_core.flight.exports import export_plan
 from recon_core.flight.mavlink_client import LinkError, MavlinkClientError, MissionClient
 from recon_core.flight.mission import (
@@ -58,6 +60,7 @@ from recon_core.geometry.camera import ViewSet
 from recon_core.geometry.frames import attitude_ned_to_enu, enu_to_geodetic, geodetic_to_enu
 from recon_core.geometry.geoid import GRID_NAME, Geoid, GeoidUnavailable
 from recon_core.msgconv import fill_viewpoints, mesh_from_msg, viewpoints_from_msg
+from recon_core.node_signals import spin_until_signalled
 from recon_core.planning.constraints import SafetyChecker
 from recon_interfaces.action import ExecuteMission, ReplanMission
 from recon_interfaces.msg import ProxyMesh
@@ -184,7 +187,8 @@ class MissionBridgeNode(LifecycleNode):
                                    goal_callback=self._on_goal,
                                    cancel_callback=lambda _: CancelResponse.ACCEPT,
                                    callback_group=self.group)
-        self.replanner = ActionClient(self, ReplanMission, replan_action, callback_group=self.group)
+        self.replanner = RecordedRequestActionClient(self, ReplanMission, replan_action,
+                                                     callback_group=self.group)
         if self.autostart:
             self.create_timer(0.1, self._autostart_once, callback_group=self.group)
         self.get_logger().info(f"unconfigured; MAVLink endpoint {self.endpoint}")
@@ -702,18 +706,18 @@ class MissionBridgeNode(LifecycleNode):
 
 
 def main(args=None):
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)  # recon_core.node_signals
     node = MissionBridgeNode()
     executor = MultiThreadedExecutor(num_threads=4)
     executor.add_node(node)
     try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+        spin_until_signalled(executor)
+    except ExternalShutdownException:
         pass
     finally:
+        rclpy.try_shutdown()  # first, as rclpy's own handler does: running callbacks see it
         executor.shutdown()
         node.destroy_node()
-        rclpy.try_shutdown()
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import ColorRGBA, String
 from std_srvs.srv import Trigger
@@ -36,6 +37,7 @@ from recon_core.geometry.meshes import SceneLoadError
 from recon_core.geometry.proxy import LEVELS, Proxy, proxy_from_file
 from recon_core.geometry.sampling import sample_surface
 from recon_core.msgconv import camera_from_camera_info, fill_mesh, float32_field, pose_from_msg
+from recon_core.node_signals import spin_until_signalled
 from recon_core.photogrammetry.stream_proxy import StreamProxyBuilder, StreamProxyConfig
 from recon_interfaces.msg import ProxyMesh, SamplePoints
 
@@ -272,18 +274,18 @@ class ProxyBuilderNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)  # recon_core.node_signals
     node = ProxyBuilderNode()
     executor = MultiThreadedExecutor(num_threads=2)  # the stream goes on during a ~/build
     executor.add_node(node)
     try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+        spin_until_signalled(executor)
+    except ExternalShutdownException:
         pass
     finally:
+        rclpy.try_shutdown()  # first, as rclpy's own handler does: running callbacks see it
         executor.shutdown()
         node.destroy_node()
-        rclpy.try_shutdown()
 
 
 if __name__ == "__main__":

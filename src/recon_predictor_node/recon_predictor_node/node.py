@@ -15,9 +15,10 @@ import traceback
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import PointCloud2, PointField
 
 from recon_core.errors import PredictionError
@@ -26,6 +27,7 @@ from recon_core.geometry.sampling import SamplePoints as CoreSamples
 from recon_core.geometry.sampling import sample_surface
 from recon_core.geometry.visibility import VisibilityConfig
 from recon_core.msgconv import camera_to_dict, float32_field, mesh_from_msg, read_flat, uint32_field
+from recon_core.node_signals import spin_until_signalled
 from recon_core.prediction.predictors import (
     PREDICTORS,
     PredictionEngine,
@@ -214,15 +216,18 @@ def point_cloud(header, points, values) -> PointCloud2:
 
 
 def main(args=None):
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)  # recon_core.node_signals
     node = ReconPredictorNode()
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
     try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
+        spin_until_signalled(executor)
+    except ExternalShutdownException:
         pass
     finally:
+        rclpy.try_shutdown()  # first, as rclpy's own handler does
+        executor.shutdown()
         node.destroy_node()
-        rclpy.try_shutdown()
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ from rclpy.exceptions import InvalidTopicNameException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rclpy.validate_topic_name import validate_topic_name
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import String
@@ -39,6 +40,7 @@ from std_msgs.msg import String
 from recon_core.data import DEN_HAAG
 from recon_core.geometry.camera import CameraModel
 from recon_core.geometry.frames import matrix_to_quat_xyzw
+from recon_core.node_signals import spin_until_signalled
 from recon_core.sim.inflight_camera import CaptureLogTail, InflightCamera
 
 STREAM = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE,
@@ -175,16 +177,17 @@ class SimCameraNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)  # recon_core.node_signals
     try:
         node = SimCameraNode()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         try:
-            executor.spin()
-        except (KeyboardInterrupt, ExternalShutdownException):
+            spin_until_signalled(executor)
+        except ExternalShutdownException:
             pass
         finally:
+            rclpy.try_shutdown()  # first, as rclpy's own handler does
             executor.shutdown()
             node.destroy_node()
     finally:

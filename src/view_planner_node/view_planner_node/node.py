@@ -32,6 +32,7 @@ from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import Image
 
 from recon_core.errors import PlanningError, PlanningErrorCode
@@ -46,6 +47,7 @@ from recon_core.msgconv import (
     read_flat,
     viewpoints_from_msg,
 )
+from recon_core.node_signals import spin_until_signalled
 from recon_core.planning import PlanningContext, PlanRequest, Progress, plan_acquisition
 from recon_core.planning.constraints import FlightConstraints, polygon_from_flat
 from recon_core.planning.oblique import ObliqueGridConfig
@@ -468,18 +470,18 @@ class ViewPlannerNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)  # recon_core.node_signals
     node = ViewPlannerNode()
     executor = MultiThreadedExecutor(num_threads=4)
     executor.add_node(node)
     try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+        spin_until_signalled(executor)
+    except ExternalShutdownException:
         pass
     finally:
+        rclpy.try_shutdown()  # first, as rclpy's own handler does: running callbacks see it
         executor.shutdown()
         node.destroy_node()
-        rclpy.try_shutdown()
 
 
 if __name__ == "__main__":
