@@ -335,7 +335,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval_predictor(args: argparse.Namespace) -> int:
-    from recon_core.learning.evaluate import evaluate_predictor
+    from recon_core.learning.evaluate import evaluate_predictor, summary_table
 
     error_map = args.out.with_name(args.out.stem + "_error_map.png")
     result = evaluate_predictor(args.dataset, args.weights, split=args.split, device=args.device,
@@ -343,12 +343,13 @@ def cmd_eval_predictor(args: argparse.Namespace) -> int:
                                 image_weights=args.image_weights)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1), encoding="utf-8")
+    args.out.with_suffix(".md").write_text(summary_table(result), encoding="utf-8")
     for target, mean in result["mean"].items():
         rho = mean["spearman"]
         images = "" if rho["learned_images"] is None else f", learned_images {rho['learned_images']:.3f}"
         print(f"{target}: {mean['n_rows']} rows, mean Spearman learned {rho['learned']:.3f}{images}, "
               f"smith {rho['smith']:.3f}, visible_count {rho['visible_count']:.3f}")
-    print(f"-> {args.out}, {args.out.with_suffix('.png')}, {error_map}")
+    print(f"-> {args.out}, {args.out.with_suffix('.md')}, {args.out.with_suffix('.png')}, {error_map}")
     return 0
 
 
@@ -542,8 +543,8 @@ def build_parser() -> argparse.ArgumentParser:
     eval_predictor.add_argument("--split", choices=["test", "train", "all"], default="test")
     eval_predictor.add_argument("--device", default="auto")
     eval_predictor.add_argument("--out", type=Path, required=True,
-                                help="eval.json (next to it: the hexbins as .png and an error "
-                                     "map of one file as _error_map.png)")
+                                help="eval.json (next to it: its tables as .md, the hexbins as "
+                                     ".png and an error map of one file as _error_map.png)")
     eval_predictor.set_defaults(run=cmd_eval_predictor)
     eval_planner = eval_commands.add_parser(
         "planner", help="plan with each planner x predictor, fly it in the simulation lab, score it")

@@ -152,6 +152,19 @@ def test_eval_predictor_on_the_test_split_beats_chance(trained, tmp_path):
         assert row["spearman"]["learned"] > 0.5
     assert result["mean"]["completeness"]["spearman"]["learned"] > 0.5
     assert out.with_suffix(".png").is_file() and (tmp_path / "eval_error_map.png").is_file()
+    # The tables beside it: one line per (family, target, proxy) with that group's means.
+    table = out.with_suffix(".md").read_text().splitlines()
+    for target in ("accuracy", "completeness"):
+        rows = [r for r in result["rows"] if r["target"] == target and r["proxy"] == "fine"]
+        learned_mean = np.mean([r["spearman"]["learned"] for r in rows])
+        smith_mean = np.mean([r["spearman"]["smith"] for r in rows])
+        wins = sum(r["spearman"]["learned"] > max(r["spearman"]["smith"], r["spearman"]["visible_count"])
+                   for r in rows)
+        assert f"| houses | {target} | fine | {len(rows)} | {learned_mean:.3f} | - | {smith_mean:.3f} |" \
+            in "\n".join(table)
+        assert any(line.startswith(f"| houses | {target} | fine |") and line.endswith(
+            f"| {wins} of {len(rows)} |") for line in table)
+    assert f"{result['mean']['completeness']['spearman']['learned']:.3f}" in table[-1]
     # Accuracy rows only where the accuracy output was trained (the run's phase-1 levels).
     phase1 = set(json.loads(learned.load_weights(run / WEIGHTS).training["config"])["phase1_levels"])
     accuracy_levels = {r["proxy"] for r in result["rows"] if r["target"] == "accuracy"}

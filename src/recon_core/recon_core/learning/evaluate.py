@@ -70,7 +70,8 @@ def evaluate_predictor(dataset: Path, weights: Path | None = None, split: str = 
             pairs[target][1].append(truth[labelled])
             with_images = images.completeness(entry, sample) \
                 if images is not None and target == "completeness" else None
-            rows.append({"scene": entry["scene"], "proxy": entry["level"],
+            rows.append({"scene": entry["scene"], "family": entry.get("family", entry["scene"]),
+                         "proxy": entry["level"],
                          "trajectory": entry["trajectory"], "target": target,
                          "n_points": int(labelled.sum()),
                          "spearman": {"learned": spearman(predicted, truth),
@@ -142,6 +143,42 @@ def _means(rows: list[dict]) -> dict:
                 "relative": float(np.nanmean(increase / np.maximum(np.abs(values), 1e-9)))}
         means[target] = entry
     return means
+
+
+PREDICTOR_COLUMNS = ("learned", "learned_images") + BASELINES
+
+
+def summary_table(result: dict) -> str:
+    """The evaluation as the README's tables: per (scene family, target, proxy level) the
+    number of rows, each predictor's mean Spearman over them, and on how many of them
+    ``learned`` beats both heuristics; then each target's mean over all rows."""
+    proxies = ("fine", "inter", "coarse", "box")
+    groups: dict[tuple, list[dict]] = {}
+    for row in sorted(result["rows"], key=lambda r: (TARGETS.index(r["target"]),
+                                                     proxies.index(r["proxy"]))):
+        groups.setdefault((row["family"], row["target"], row["proxy"]), []).append(row["spearman"])
+
+    def mean(values) -> str:
+        values = [v for v in values if v is not None and np.isfinite(v)]
+        return f"{np.mean(values):.3f}" if values else "-"
+
+    lines = ["| scenes | target | proxy | rows | " + " | ".join(PREDICTOR_COLUMNS)
+             + " | rows learned wins |", "|---" * (5 + len(PREDICTOR_COLUMNS)) + "|"]
+    for family in dict.fromkeys(r["family"] for r in result["rows"]):
+        for (group_family, target, proxy), rhos in groups.items():
+            if group_family != family:
+                continue
+            wins = sum(np.isfinite(r["learned"]) and all(
+                not np.isfinite(r[b]) or r["learned"] > r[b] for b in BASELINES) for r in rhos)
+            lines.append(f"| {family} | {target} | {proxy} | {len(rhos)} | "
+                         + " | ".join(mean(r[name] for r in rhos) for name in PREDICTOR_COLUMNS)
+                         + f" | {wins} of {len(rhos)} |")
+    lines.append("")
+    for target, entry in result["mean"].items():
+        rho = entry["spearman"]
+        lines.append(f"Over all {entry['n_rows']} {target} rows: " + ", ".join(
+            f"{name} {rho[name]:.3f}" for name in PREDICTOR_COLUMNS if rho[name] is not None) + ".")
+    return "\n".join(lines) + "\n"
 
 
 def _hexbins(path: Path, pairs: dict) -> None:
