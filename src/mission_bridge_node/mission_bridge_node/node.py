@@ -60,7 +60,7 @@ from recon_core.geometry.camera import ViewSet
 from recon_core.geometry.frames import attitude_ned_to_enu, enu_to_geodetic, geodetic_to_enu
 from recon_core.geometry.geoid import GRID_NAME, Geoid, GeoidUnavailable
 from recon_core.msgconv import fill_viewpoints, mesh_from_msg, viewpoints_from_msg
-from recon_core.node_signals import spin_until_signalled
+from recon_core.node_signals import GoalTracker, spin_until_signalled
 from recon_core.planning.constraints import SafetyChecker
 from recon_interfaces.action import ExecuteMission, ReplanMission
 from recon_interfaces.msg import ProxyMesh
@@ -183,7 +183,9 @@ class MissionBridgeNode(LifecycleNode):
         self.telemetry_timer = None
         self.create_subscription(ProxyMesh, "/proxy/mesh", self._on_proxy, LATCHED,
                                  callback_group=self.group)
-        self.server = ActionServer(self, ExecuteMission, "~/execute", self._execute,
+        self.goals = GoalTracker()
+        """The running mission; main() ends its monitoring before the context goes."""
+        self.server = ActionServer(self, ExecuteMission, "~/execute", self.goals.counted(self._execute),
                                    goal_callback=self._on_goal,
                                    cancel_callback=lambda _: CancelResponse.ACCEPT,
                                    callback_group=self.group)
@@ -520,6 +522,10 @@ class MissionBridgeNode(LifecycleNode):
                 state = "vehicle holding position" if held else "the vehicle did not confirm HOLD"
                 return answer(Result.CANCELED, f"mission canceled by the client; {state}",
                               photos_taken, in_segment)
+            if self.goals.stopping.is_set():  # Ctrl-C: the autopilot holds the mission, not us
+                return fail(Result.CANCELED, f"mission_bridge is shutting down after {photos_taken} "
+                            f"of {num_views} photos; the vehicle flies its uploaded mission on (its "
+                            "link-loss failsafe may decide otherwise)")
             if time.monotonic() > deadline:
                 return fail(Result.INTERNAL_ERROR, f"mission not finished within {self.mission_timeout_s} s")
             if not client.is_connected():
@@ -692,7 +698,8 @@ class MissionBridgeNode(LifecycleNode):
             return None, f"{name} did not accept the re-plan"
         answer = handle.get_result_async()
         while not answer.done():
-            if time.monotonic() > deadline or goal_handle.is_cancel_requested:
+            if time.monotonic() > deadline or goal_handle.is_cancel_requested \
+                    or self.goals.stopping.is_set():
                 handle.cancel_goal_async()
                 return None, f"{name} gave no re-plan within {self.replan_timeout_s:g} s"
             time.sleep(0.05)
@@ -715,7 +722,8 @@ def main(args=None):
     except ExternalShutdownException:
         pass
     finally:
-        rclpy.try_shutdown()  # first, as rclpy's own handler does: running callbacks see it
+        node.goals.stop(executor)
+        rclpy.try_shutdown()
         executor.shutdown()
         node.destroy_node()
 

@@ -283,7 +283,7 @@ def main(args=None):
     except ExternalShutdownException:
         pass
     finally:
-        rclpy.try_shutdown()  # first, as rclpy's own handler does: running callbacks see it
+        rclpy.try_shutdown()  # first, as rclpy's own handler does
         executor.shutdown()
         node.destroy_node()
 

@@ -7,36 +7,92 @@ destroyed. CI saw it once, a segfault in ``rcl_trigger_guard_condition`` when si
 sent SIGINT (rclpy 7.1.5). The nodes therefore init rclpy with
 ``signal_handler_options=SignalHandlerOptions.NO`` and spin with ``spin_until_signalled``: the
 signal only sets a flag, and the main thread then shuts down in order (context, executor,
-node). Duck-typed on the executor, so the core imports no rclpy.
+node). Duck-typed on the executor, so the core imports no rclpy. ``GoalTracker`` ends a
+node's running action goals before that shutdown, with an answer to each client.
 """
 
 from __future__ import annotations
 
 import signal
 import threading
+import time
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 """The signals rclpy's default handlers catch, and so the ones a launch file sends."""
 
 
-def spin_until_signalled(executor, poll_s: float = 0.1) -> int:
-    """Spin ``executor`` until SIGINT or SIGTERM arrives; the signal's number.
+def spin_until_signalled(executor, poll_s: float = 0.1) -> int | None:
+    """Spin ``executor`` until SIGINT or SIGTERM arrives (its number is returned) or the
+    executor's context is shut down by someone else (None).
 
-    ``poll_s`` bounds how long a signal waits for the executor's wait to return. Raises what
-    ``spin_once`` raises (rclpy's ExternalShutdownException when the context is shut down
-    by someone else)."""
+    ``poll_s`` bounds how long a signal waits for the executor's wait to return. The first
+    signal puts the process's old handlers back, so a second one forces the exit (Python's
+    KeyboardInterrupt for SIGINT) even while a long callback holds a single-threaded
+    executor. Raises what ``spin_once`` raises."""
     received: list[int] = []
     stop = threading.Event()
+    previous: dict = {}
+
+    def restore_handlers():
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
     def on_signal(signum, _frame):
         received.append(signum)
         stop.set()
+        restore_handlers()
 
-    previous = {signum: signal.signal(signum, on_signal) for signum in STOP_SIGNALS}
-    try:
-        while not stop.is_set():
+    context = getattr(executor, "context", None)  # rclpy's MultiThreadedExecutor swallows
+    previous.update({signum: signal.signal(signum, on_signal) for signum in STOP_SIGNALS})
+    try:  # ExternalShutdownException, so the context is also asked
+        while not stop.is_set() and (context is None or context.ok()):
             executor.spin_once(timeout_sec=poll_s)
-    finally:  # a second signal during the shutdown gets the process's old handler (it forces)
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
-    return received[0]
+    finally:
+        restore_handlers()
+    return received[0] if received else None
+
+
+class GoalTracker:
+    """The action goals a node is running, so that a stop ends them first.
+
+    A node's main calls ``stop(executor)`` after the spinning ends and before the context
+    shuts down: ``stopping`` tells each goal's loop to give up, and the executor spins on
+    until every goal has ended and its answer has gone out (rclpy sends an action's result
+    from an executor task, so an answer made after the last spin never reaches the client).
+    Ctrl-C thus ends a process within seconds, not when a 10-minute plan or a flight is done,
+    and each client hears why."""
+
+    def __init__(self):
+        self.stopping = threading.Event()
+        """Set by stop(): goals end at their next check."""
+        self._running = 0
+        self._lock = threading.Lock()
+
+    @property
+    def running(self) -> int:
+        with self._lock:
+            return self._running
+
+    def counted(self, execute):
+        """``execute`` (an action server's execute callback), counted while it runs."""
+        def run(goal_handle):
+            with self._lock:
+                self._running += 1
+            try:
+                return execute(goal_handle)
+            finally:
+                with self._lock:
+                    self._running -= 1
+        return run
+
+    def stop(self, executor, timeout_s: float = 5.0, answer_s: float = 0.3) -> bool:
+        """Set ``stopping`` and spin ``executor`` until no goal runs (at most ``timeout_s``),
+        then ``answer_s`` more for the answers to go out; False if a goal still runs."""
+        self.stopping.set()
+        deadline = time.monotonic() + timeout_s
+        while self.running and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        answered = time.monotonic() + answer_s
+        while time.monotonic() < answered:
+            executor.spin_once(timeout_sec=0.05)
+        return self.running == 0

@@ -158,8 +158,8 @@ def test_eval_predictor_on_the_test_split_beats_chance(trained, tmp_path):
         rows = [r for r in result["rows"] if r["target"] == target and r["proxy"] == "fine"]
         learned_mean = np.mean([r["spearman"]["learned"] for r in rows])
         smith_mean = np.mean([r["spearman"]["smith"] for r in rows])
-        wins = sum(r["spearman"]["learned"] > max(r["spearman"]["smith"], r["spearman"]["visible_count"])
-                   for r in rows)
+        wins = sum(all(not np.isfinite(r["spearman"][b]) or r["spearman"]["learned"] > r["spearman"][b]
+                       for b in ("smith", "visible_count")) for r in rows)
         assert f"| houses | {target} | fine | {len(rows)} | {learned_mean:.3f} | - | {smith_mean:.3f} |" \
             in "\n".join(table)
         assert any(line.startswith(f"| houses | {target} | fine |") and line.endswith(

@@ -47,7 +47,7 @@ from recon_core.msgconv import (
     read_flat,
     viewpoints_from_msg,
 )
-from recon_core.node_signals import spin_until_signalled
+from recon_core.node_signals import GoalTracker, spin_until_signalled
 from recon_core.planning import PlanningContext, PlanRequest, Progress, plan_acquisition
 from recon_core.planning.constraints import FlightConstraints, polygon_from_flat
 from recon_core.planning.oblique import ObliqueGridConfig
@@ -161,11 +161,14 @@ class ViewPlannerNode(Node):
                                  callback_group=self.group)
         self.path_pub = self.create_publisher(Path, "~/path", LATCHED)
         self.views_pub = self.create_publisher(ViewpointArray, "~/viewpoints", LATCHED)
-        self.server = ActionServer(self, PlanAcquisition, "~/plan", self._execute,
+        self.goals = GoalTracker()
+        """The running plans and re-plans; main() stops them before the context goes."""
+        self.server = ActionServer(self, PlanAcquisition, "~/plan", self.goals.counted(self._execute),
                                    goal_callback=self._on_goal,
                                    cancel_callback=lambda _: CancelResponse.ACCEPT,
                                    callback_group=self.group)
-        self.replan_server = ActionServer(self, ReplanMission, "~/replan", self._execute_replan,
+        self.replan_server = ActionServer(self, ReplanMission, "~/replan",
+                                          self.goals.counted(self._execute_replan),
                                           cancel_callback=lambda _: CancelResponse.ACCEPT,
                                           callback_group=self.group)
         prefix = p("inflight_topic_prefix", "/inflight/camera").value.rstrip("/")
@@ -316,7 +319,7 @@ class ViewPlannerNode(Node):
             goal_handle.publish_feedback(feedback)
 
         def canceled():
-            return goal_handle.is_cancel_requested
+            return goal_handle.is_cancel_requested or self.goals.stopping.is_set()
 
         try:
             context = self._wait_for_context(canceled)
@@ -365,8 +368,13 @@ class ViewPlannerNode(Node):
             self.get_logger().error(f"{what} crashed: {traceback.format_exc()}")
             result.error_code, result.message = Result.INTERNAL_ERROR, f"internal error: {error}"
         result.planning_time_s = time.perf_counter() - started
-        if isinstance(error, PlanningError) and error.code == PlanningErrorCode.CANCELED:
+        canceled = isinstance(error, PlanningError) and error.code == PlanningErrorCode.CANCELED
+        if canceled and goal_handle.is_cancel_requested:
             goal_handle.canceled()
+        elif canceled:  # by self.goals.stop(), not by the client
+            result.message = f"{what} stopped: view_planner is shutting down"
+            self.get_logger().warn(result.message)
+            goal_handle.abort()
         else:
             if isinstance(error, PlanningError):
                 self.get_logger().warn(f"{what} failed: {error.message}")
@@ -414,7 +422,7 @@ class ViewPlannerNode(Node):
             goal_handle.publish_feedback(feedback)
 
         def canceled():
-            return goal_handle.is_cancel_requested
+            return goal_handle.is_cancel_requested or self.goals.stopping.is_set()
 
         try:
             request = self.replan_request(goal_handle.request)
@@ -479,7 +487,8 @@ def main(args=None):
     except ExternalShutdownException:
         pass
     finally:
-        rclpy.try_shutdown()  # first, as rclpy's own handler does: running callbacks see it
+        node.goals.stop(executor)
+        rclpy.try_shutdown()
         executor.shutdown()
         node.destroy_node()
 

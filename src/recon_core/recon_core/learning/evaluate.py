@@ -150,13 +150,16 @@ PREDICTOR_COLUMNS = ("learned", "learned_images") + BASELINES
 
 def summary_table(result: dict) -> str:
     """The evaluation as the README's tables: per (scene family, target, proxy level) the
-    number of rows, each predictor's mean Spearman over them, and on how many of them
-    ``learned`` beats both heuristics; then each target's mean over all rows."""
+    number of rows, each predictor's mean Spearman over them ('-': none finite), and on how
+    many of them ``learned`` beats both heuristics (a heuristic whose Spearman is NaN, a
+    constant prediction that ranks nothing, counts as beaten); then each target's mean over
+    all rows."""
     proxies = ("fine", "inter", "coarse", "box")
     groups: dict[tuple, list[dict]] = {}
     for row in sorted(result["rows"], key=lambda r: (TARGETS.index(r["target"]),
                                                      proxies.index(r["proxy"]))):
-        groups.setdefault((row["family"], row["target"], row["proxy"]), []).append(row["spearman"])
+        groups.setdefault((row.get("family", row["scene"]), row["target"], row["proxy"]), []).append(
+            row["spearman"])
 
     def mean(values) -> str:
         values = [v for v in values if v is not None and np.isfinite(v)]
@@ -164,7 +167,7 @@ def summary_table(result: dict) -> str:
 
     lines = ["| scenes | target | proxy | rows | " + " | ".join(PREDICTOR_COLUMNS)
              + " | rows learned wins |", "|---" * (5 + len(PREDICTOR_COLUMNS)) + "|"]
-    for family in dict.fromkeys(r["family"] for r in result["rows"]):
+    for family in dict.fromkeys(r.get("family", r["scene"]) for r in result["rows"]):
         for (group_family, target, proxy), rhos in groups.items():
             if group_family != family:
                 continue
@@ -177,7 +180,7 @@ def summary_table(result: dict) -> str:
     for target, entry in result["mean"].items():
         rho = entry["spearman"]
         lines.append(f"Over all {entry['n_rows']} {target} rows: " + ", ".join(
-            f"{name} {rho[name]:.3f}" for name in PREDICTOR_COLUMNS if rho[name] is not None) + ".")
+            f"{name} {mean([rho[name]])}" for name in PREDICTOR_COLUMNS if rho[name] is not None) + ".")
     return "\n".join(lines) + "\n"
 
 

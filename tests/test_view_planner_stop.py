@@ -1,0 +1,68 @@
+"""view_planner in its own process, stopped by SIGINT (as `ros2 launch` and `recon graph` stop
+it) while it is planning: it answers the goal (aborted, shutting down) and exits at once and
+cleanly, instead of finishing the plan first."""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import pytest
+import trimesh
+from ros_helpers import NodeProcess
+
+from recon_core.msgconv import fill_mesh
+
+
+@pytest.mark.timeout(120)
+def test_sigint_during_a_plan_stops_the_process_within_seconds(ros_context, tmp_path):
+    import rclpy
+    from action_msgs.msg import GoalStatus
+    from rclpy.action import ActionClient
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    from recon_interfaces.action import PlanAcquisition
+    from recon_interfaces.msg import ProxyMesh
+
+    planner = NodeProcess("view_planner_node.node", tmp_path / "view_planner.log",
+                          {"sample_spacing": 5.0, "tour_time_limit_s": 0.2})
+    node = rclpy.create_node("view_planner_stop_test")
+    try:
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        mesh = trimesh.util.concatenate([
+            trimesh.creation.box((80, 80, 1)).apply_translation([0, 0, 0.5]),
+            trimesh.creation.box((14, 14, 24)).apply_translation([-12, 0, 13])])
+        node.create_publisher(ProxyMesh, "/proxy/mesh", latched).publish(fill_mesh(ProxyMesh(), mesh))
+        action = ActionClient(node, PlanAcquisition, "/view_planner/plan")
+        assert action.wait_for_server(timeout_sec=60.0), planner.output()
+        # A search far longer than the test's patience: the node stops only if it gives up.
+        goal = PlanAcquisition.Goal(planner="smith2018", predictor="smith", min_altitude=5.0,
+                                    max_altitude=80.0, max_images=40,
+                                    parameters_yaml="{evaluations_per_view: 100000, max_sweeps: 1000}")
+        feedback = []
+        deadline = time.monotonic() + 60.0
+        while not feedback and time.monotonic() < deadline:  # the planner may still lack the proxy
+            sent = action.send_goal_async(goal, feedback_callback=feedback.append)
+            rclpy.spin_until_future_complete(node, sent, timeout_sec=10.0)
+            handle = sent.result()
+            if handle is None or not handle.accepted:
+                time.sleep(0.5)
+                continue
+            answer = handle.get_result_async()
+            while not feedback and not answer.done() and time.monotonic() < deadline:
+                rclpy.spin_once(node, timeout_sec=0.1)
+        assert feedback, f"no planning feedback: {planner.output()}"
+        signalled = time.monotonic()
+        code = planner.stop(timeout=10.0, sig=signal.SIGINT)
+        stopped_after = time.monotonic() - signalled
+        rclpy.spin_until_future_complete(node, answer, timeout_sec=5.0)  # sent before it exited
+    finally:
+        node.destroy_node()
+        planner.stop()
+    assert code == 0, planner.output()
+    assert stopped_after < 5.0, planner.output()
+    assert answer.done(), "the goal was not answered before the process exited"
+    assert answer.result().status == GoalStatus.STATUS_ABORTED
+    assert answer.result().result.error_code == PlanAcquisition.Result.CANCELED
+    assert "shutting down" in answer.result().result.message
