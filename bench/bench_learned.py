@@ -145,7 +145,8 @@ def _measure_training(config: learned.NetworkConfig, views_per_point: int, bf16:
 
 def run(results: dict) -> None:
     """Add results["learned_predictor"]: points/s per view count and precision, the matmul
-    GFLOP/s of this run, and Smith's points/s on the same requests."""
+    GFLOP/s of this run, what precision "auto" picks here, and Smith's points/s on the same
+    requests."""
     rng = np.random.default_rng(0)
     torch.manual_seed(0)
     from recon_core.prediction.models import SHIPPED_WEIGHTS
@@ -154,6 +155,7 @@ def run(results: dict) -> None:
     if SHIPPED_WEIGHTS.is_file():
         configs["shipped"] = learned.load_weights(SHIPPED_WEIGHTS).net.config
     entry = {"threads": torch.get_num_threads(), "points": POINTS,
+             "auto_precision": learned.resolve_precision("auto", "cpu"),
              "matmul_gflops": {"fp32": _matmul_gflops(torch.float32),
                                "bf16": _matmul_gflops(torch.bfloat16)}}
     for name, config in configs.items():

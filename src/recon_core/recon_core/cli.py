@@ -406,7 +406,8 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--batch-size", type=int, default=2048, help="points per chunk")
     predict.add_argument("--threads", type=int, default=0, help="torch threads; 0 = default")
     predict.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
-                         help="learned: bf16 weights, or auto (bf16 on a GPU or an AMX CPU)")
+                         help="learned: bf16 weights, or auto (bf16 on a GPU or a CPU with AMX or "
+                              "AVX512-BF16)")
     predict.add_argument("--target", choices=["completeness", "accuracy"], default="completeness",
                          help="which output of the learned predictor")
     predict.add_argument("--max-range", type=float, default=120.0,

@@ -171,3 +171,14 @@ def test_a_named_training_preset_makes_the_shipped_models_settings():
     matching = [name for name, make in PRESETS.items()
                 if isinstance(preset := make(), TrainConfig) and settings(preset) == shipped]
     assert matching, f"no preset has the shipped settings {shipped}"
+
+
+@pytest.mark.parametrize("flags, fast", [
+    ("fpu sse2 avx2 avx512f avx512bw", False),  # AVX-512 without bf16: emulated, fp32 is faster
+    ("fpu avx2 avx512f avx512_bf16 avx512_vnni", True),  # AMD Zen 4, Intel Cooper Lake
+    ("fpu avx512f amx_bf16 amx_tile amx_int8", True),  # Intel Sapphire Rapids
+])
+def test_auto_precision_takes_bf16_where_the_cpu_has_native_bf16(flags, fast):
+    cpuinfo = f"processor\t: 0\nmodel name\t: some cpu amx_bf16 avx512_bf16\nflags\t\t: {flags}\n"
+    assert learned.cpu_has_fast_bf16(cpuinfo) is fast  # the model name's words do not count
+    assert learned.cpu_has_fast_bf16(cpuinfo.replace("flags", "bugs")) is False

@@ -19,8 +19,8 @@
     # Predictor for requests that name none; "" = learned once trained weights ship, else smith.
     default_predictor: ""
     # Learned predictor: weights file ("" = the shipped model), torch device (cpu, cuda, auto),
-    # points per chunk, torch threads (0 = default), fp32, bf16 or auto (bf16 on a GPU or an AMX
-    # CPU), and which output to serve.
+    # points per chunk, torch threads (0 = default), fp32, bf16 or auto (bf16 on a GPU or a CPU
+    # with AMX or AVX512-BF16), and which output to serve.
     weights: ""
     device: auto
     batch_size: 2048

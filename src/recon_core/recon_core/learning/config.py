@@ -59,7 +59,7 @@ class TrainConfig:
     """Validation points drawn once, the same every epoch (0 = all): validating a whole
     scene each epoch costs more than the epoch on 2 cores."""
     precision: str = "auto"
-    """"bf16" autocast, "fp32", or "auto" (bf16 where the CPU has AMX or on a GPU)."""
+    """"bf16" autocast, "fp32", or "auto" (bf16 where the CPU has AMX or AVX512-BF16, or on a GPU)."""
     device: str = "auto"
     """torch device; "auto" = the GPU when there is one."""
     threads: int = 0

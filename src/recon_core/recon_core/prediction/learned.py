@@ -272,13 +272,30 @@ def resolve_device(device: str) -> str:
     return device
 
 
+FAST_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+"""CPU flags (/proc/cpuinfo) with native bf16 matrix instructions, which oneDNN uses: AMX
+(Intel Sapphire Rapids and later) and AVX512-BF16 (Intel Cooper Lake, AMD Zen 4). Measured on
+the 2-core AMD EPYC build machine (avx512_bf16, no AMX) on 2026-12-21: torch matmul 52 GFLOP/s
+fp32, 263 bf16; the shipped network 1,669 -> 3,231 points/s at K = 30."""
+
+
+def cpu_has_fast_bf16(cpuinfo: str) -> bool:
+    """Whether a /proc/cpuinfo text lists one of :data:`FAST_BF16_CPU_FLAGS`."""
+    flags = set()
+    for line in cpuinfo.splitlines():
+        name, _, value = line.partition(":")
+        if name.strip() == "flags":
+            flags.update(value.split())
+    return any(flag in flags for flag in FAST_BF16_CPU_FLAGS)
+
+
 def bf16_is_fast(device: str) -> bool:
-    """bf16 pays on a GPU and on CPUs with AMX (Intel Sapphire Rapids and later); elsewhere the
-    CPU emulates it and fp32 is faster."""
+    """bf16 pays on a GPU and on CPUs with native bf16 instructions; elsewhere the CPU
+    emulates it and fp32 is faster."""
     if device.startswith("cuda"):
         return True
     try:
-        return "amx_bf16" in Path("/proc/cpuinfo").read_text()
+        return cpu_has_fast_bf16(Path("/proc/cpuinfo").read_text())
     except OSError:
         return False
 
@@ -320,7 +337,7 @@ def predict_points(net: SpatialNet, points: np.ndarray, normals: np.ndarray, vie
 
 
 def cast_for_precision(net: SpatialNet, precision: str) -> SpatialNet:
-    """fp32, or bf16 weights (faster than autocast on CPUs with AMX; the normalisation
+    """fp32, or bf16 weights (faster than autocast on CPUs with AMX or AVX512-BF16; the normalisation
     buffers stay fp32)."""
     if precision == "fp32":
         return net.float()

@@ -46,8 +46,9 @@ class PredictorOptions:
     threads: int = 0
     """torch CPU threads; 0 = torch's default."""
     precision: str = "auto"
-    """"fp32", "bf16" weights (about 2x faster on CPUs with AMX; Spearman with fp32 >= 0.995,
-    tested), or "auto": bf16 on a GPU or an AMX CPU, else fp32. learned_images runs fp32."""
+    """"fp32", "bf16" weights (about 2x faster on CPUs with AMX or AVX512-BF16; Spearman with
+    fp32 >= 0.995, tested), or "auto": bf16 on a GPU or such a CPU, else fp32. learned_images
+    runs fp32."""
     target: str = "completeness"
     """Which output `learned` serves: "completeness" (phase 2, aware of proxy error) or
     "accuracy" (phase 1)."""
