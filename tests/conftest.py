@@ -15,3 +15,19 @@ def ros_context():
     rclpy.init()
     yield
     rclpy.try_shutdown()
+
+
+@pytest.fixture
+def isolated_ros(monkeypatch):
+    """An rclpy context on a DDS domain of its own (201-232, outside the runs' 100-199),
+    inherited by the node processes the test starts: what it latches (a /proxy/mesh) cannot
+    reach the nodes of later tests, which share the run's domain."""
+    import random
+
+    import rclpy
+    domain = random.randint(201, 232)
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain)
+    yield context
+    rclpy.try_shutdown(context=context)

@@ -25,10 +25,11 @@ SPEEDUP = 5.0
 
 
 @pytest.mark.timeout(180)
-def test_sigint_mid_flight_answers_the_goal_and_leaves_the_vehicle_flying(ros_context, tmp_path):
+def test_sigint_mid_flight_answers_the_goal_and_leaves_the_vehicle_flying(isolated_ros, tmp_path):
     import rclpy
     from action_msgs.msg import GoalStatus
     from rclpy.action import ActionClient
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
     from recon_interfaces.action import ExecuteMission
@@ -40,7 +41,9 @@ def test_sigint_mid_flight_answers_the_goal_and_leaves_the_vehicle_flying(ros_co
         "mavlink_endpoint": f"udpin://127.0.0.1:{port}", "autostart": True,
         "origin_latitude": HOME[0], "origin_longitude": HOME[1], "origin_altitude": HOME[2],
         "connect_timeout_s": 10.0, "min_altitude": 10.0, "max_altitude": 120.0})
-    node = rclpy.create_node("mission_bridge_stop_test")
+    node = rclpy.create_node("mission_bridge_stop_test", context=isolated_ros)
+    executor = SingleThreadedExecutor(context=isolated_ros)
+    executor.add_node(node)
     try:
         vehicle.start()
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -60,26 +63,27 @@ def test_sigint_mid_flight_answers_the_goal_and_leaves_the_vehicle_flying(ros_co
         sent = action.send_goal_async(
             ExecuteMission.Goal(viewpoints=fill_viewpoints(ViewpointArray(), views), start=True),
             feedback_callback=lambda message: feedback.append(message.feedback))
-        rclpy.spin_until_future_complete(node, sent, timeout_sec=10.0)
+        executor.spin_until_future_complete(sent, timeout_sec=10.0)
         handle = sent.result()
         assert handle is not None and handle.accepted, bridge.output()
         deadline = time.monotonic() + 60.0
         answer = handle.get_result_async()
         while not (feedback and feedback[-1].position.z > 20.0) and not answer.done() \
                 and time.monotonic() < deadline:  # airborne, on its way to the first photo
-            rclpy.spin_once(node, timeout_sec=0.1)
+            executor.spin_once(timeout_sec=0.1)
         assert not answer.done(), f"{answer.result().result.message}\n{bridge.output()}"
         assert feedback and feedback[-1].position.z > 20.0, bridge.output()
         signalled = time.monotonic()
         code = bridge.stop(timeout=10.0, sig=signal.SIGINT)
         stopped_after = time.monotonic() - signalled
-        rclpy.spin_until_future_complete(node, answer, timeout_sec=5.0)  # sent before it exited
+        executor.spin_until_future_complete(answer, timeout_sec=5.0)  # sent before it exited
         photos_by_stop = len(vehicle.photo_log)
         flies_on = time.monotonic() + 30.0  # a 150 m leg takes 3 s here
         while len(vehicle.photo_log) == photos_by_stop and time.monotonic() < flies_on:
             time.sleep(0.2)
         photos_later = len(vehicle.photo_log)
     finally:
+        executor.shutdown()
         node.destroy_node()
         bridge.stop()
         vehicle.stop()

@@ -15,10 +15,11 @@ from recon_core.msgconv import fill_mesh
 
 
 @pytest.mark.timeout(120)
-def test_sigint_during_a_plan_stops_the_process_within_seconds(ros_context, tmp_path):
+def test_sigint_during_a_plan_stops_the_process_within_seconds(isolated_ros, tmp_path):
     import rclpy
     from action_msgs.msg import GoalStatus
     from rclpy.action import ActionClient
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
     from recon_interfaces.action import PlanAcquisition
@@ -26,7 +27,9 @@ def test_sigint_during_a_plan_stops_the_process_within_seconds(ros_context, tmp_
 
     planner = NodeProcess("view_planner_node.node", tmp_path / "view_planner.log",
                           {"sample_spacing": 5.0, "tour_time_limit_s": 0.2})
-    node = rclpy.create_node("view_planner_stop_test")
+    node = rclpy.create_node("view_planner_stop_test", context=isolated_ros)
+    executor = SingleThreadedExecutor(context=isolated_ros)
+    executor.add_node(node)
     try:
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -44,20 +47,21 @@ def test_sigint_during_a_plan_stops_the_process_within_seconds(ros_context, tmp_
         deadline = time.monotonic() + 60.0
         while not feedback and time.monotonic() < deadline:  # the planner may still lack the proxy
             sent = action.send_goal_async(goal, feedback_callback=feedback.append)
-            rclpy.spin_until_future_complete(node, sent, timeout_sec=10.0)
+            executor.spin_until_future_complete(sent, timeout_sec=10.0)
             handle = sent.result()
             if handle is None or not handle.accepted:
                 time.sleep(0.5)
                 continue
             answer = handle.get_result_async()
             while not feedback and not answer.done() and time.monotonic() < deadline:
-                rclpy.spin_once(node, timeout_sec=0.1)
+                executor.spin_once(timeout_sec=0.1)
         assert feedback, f"no planning feedback: {planner.output()}"
         signalled = time.monotonic()
         code = planner.stop(timeout=10.0, sig=signal.SIGINT)
         stopped_after = time.monotonic() - signalled
-        rclpy.spin_until_future_complete(node, answer, timeout_sec=5.0)  # sent before it exited
+        executor.spin_until_future_complete(answer, timeout_sec=5.0)  # sent before it exited
     finally:
+        executor.shutdown()
         node.destroy_node()
         planner.stop()
     assert code == 0, planner.output()
