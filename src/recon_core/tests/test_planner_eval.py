@@ -96,6 +96,8 @@ def test_two_planners_flown_scored_and_resumed(tmp_path):
     assert saved == json.loads(json.dumps(report))
     table = (tmp_path / "report.md").read_text()
     assert table.count("| smith2018 | smith |") == 1 and table.count("| iterative | smith |") == 1
+    for run in report["runs"]:
+        assert f"| {run['planner']} | smith | {run['images']} ({run['registered_images']}) |" in table
     assert (tmp_path / "completeness_maps.png").stat().st_size > 10_000
     stamps = {p: p.stat().st_mtime_ns for p in (tmp_path / "runs").rglob("result.json")}
     assert planner_eval.evaluate_planners(config, tmp_path) == report  # resumed: nothing re-flown

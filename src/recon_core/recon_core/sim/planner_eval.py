@@ -339,14 +339,18 @@ def report_markdown(report: dict) -> str:
              "Unsafe: planned views and tour legs the true scene puts closer than the clearance "
              "(not flown).",
              "",
-             "| planner | predictor | images | unsafe views / legs | flight min | planning s "
+             "Registered: the images the reconstruction placed (a flight whose views connect "
+             "weakly loses some, or splits into models of which the largest counts).",
+             "",
+             "| planner | predictor | images (registered) | unsafe views / legs | flight min | planning s "
              "| accuracy 70/80/90/95 | completeness 70/80/90/95 | precision | recall | F-score "
              "| georef. offset cm |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for run in report["runs"]:
         accuracy = "/".join(cm(run["accuracy_m"][q]) for q in PERCENTILES)
         completeness = "/".join(cm(run["completeness_m"][q]) for q in PERCENTILES)
-        lines.append(f"| {run['planner']} | {run['predictor']} | {run['images']} | "
+        lines.append(f"| {run['planner']} | {run['predictor']} | {run['images']} "
+                     f"({run['registered_images']}) | "
                      f"{run['unsafe_views']} / {run['unsafe_legs']} | {run['flight_time_s'] / 60:.1f} | "
                      f"{run['planning_time_s']:.0f} | "
                      f"{accuracy} | {completeness} | {run['precision']:.3f} | {run['recall']:.3f} | "
