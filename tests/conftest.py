@@ -19,13 +19,14 @@ def ros_context():
 
 @pytest.fixture
 def isolated_ros(monkeypatch):
-    """An rclpy context on a DDS domain of its own (201-232, outside the runs' 100-199),
+    """An rclpy context on a DDS domain of its own (215-232: outside the runs' 100-199, and
+    ports above Linux's ephemeral range, where free_udp_port's MAVLink ports come from),
     inherited by the node processes the test starts: what it latches (a /proxy/mesh) cannot
     reach the nodes of later tests, which share the run's domain."""
     import random
 
     import rclpy
-    domain = random.randint(201, 232)
+    domain = random.randint(215, 232)
     monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain)

@@ -351,6 +351,9 @@ class MissionBridgeNode(LifecycleNode):
 
     # --- mission ---------------------------------------------------------------------------
     def _on_goal(self, goal):
+        if self.goals.stopping.is_set():
+            self.get_logger().warn("rejecting mission: mission_bridge is shutting down")
+            return GoalResponse.REJECT
         if not self.active:
             self.get_logger().warn("rejecting mission: bridge is not active")
             return GoalResponse.REJECT
@@ -416,6 +419,9 @@ class MissionBridgeNode(LifecycleNode):
             client = self._connected_client()
         except LinkError as error:
             return self._fail(goal_handle, Result.NOT_CONNECTED, f"no vehicle to upload to: {error}")
+        if self.goals.stopping.is_set():
+            return self._fail(goal_handle, Result.CANCELED,
+                              "mission_bridge is shutting down: mission not uploaded")
         try:
             # An armed vehicle still in mission mode would fly a new mission on upload: hold it
             # first, so that only goal.start ever starts one.
@@ -435,6 +441,9 @@ class MissionBridgeNode(LifecycleNode):
             goal_handle.succeed()
             return Result(error_code=Result.OK, message=f"uploaded {len(views)} viewpoints; "
                           "not started (goal.start is false)")
+        if self.goals.stopping.is_set():  # nothing would follow the flight
+            return self._fail(goal_handle, Result.CANCELED,
+                              "mission_bridge is shutting down: mission uploaded, not started")
         try:
             client.start()
         except MavlinkClientError as error:
@@ -691,15 +700,17 @@ class MissionBridgeNode(LifecycleNode):
         goal.start.x, goal.start.y, goal.start.z = (float(v) for v in position)
         deadline = time.monotonic() + self.replan_timeout_s
         sent = self.replanner.send_goal_async(goal)
-        while not sent.done() and time.monotonic() < deadline:
+        while not sent.done() and time.monotonic() < deadline and not self.goals.stopping.is_set():
             time.sleep(0.05)
         handle = sent.result() if sent.done() else None
         if handle is None or not handle.accepted:
             return None, f"{name} did not accept the re-plan"
         answer = handle.get_result_async()
         while not answer.done():
-            if time.monotonic() > deadline or goal_handle.is_cancel_requested \
-                    or self.goals.stopping.is_set():
+            if self.goals.stopping.is_set():
+                handle.cancel_goal_async()
+                return None, "re-plan abandoned: mission_bridge is shutting down"
+            if time.monotonic() > deadline or goal_handle.is_cancel_requested:
                 handle.cancel_goal_async()
                 return None, f"{name} gave no re-plan within {self.replan_timeout_s:g} s"
             time.sleep(0.05)
@@ -722,10 +733,13 @@ def main(args=None):
     except ExternalShutdownException:
         pass
     finally:
-        node.goals.stop(executor)
-        rclpy.try_shutdown()
-        executor.shutdown()
-        node.destroy_node()
+        try:
+            if not node.goals.stop(executor):
+                node.get_logger().warn("a goal was still running when the node stopped")
+        finally:
+            rclpy.try_shutdown()
+            executor.shutdown()
+            node.destroy_node()
 
 
 if __name__ == "__main__":

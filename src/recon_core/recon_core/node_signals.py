@@ -13,6 +13,7 @@ node's running action goals before that shutdown, with an answer to each client.
 
 from __future__ import annotations
 
+import os
 import signal
 import threading
 import time
@@ -86,13 +87,25 @@ class GoalTracker:
         return run
 
     def stop(self, executor, timeout_s: float = 5.0, answer_s: float = 0.3) -> bool:
-        """Set ``stopping`` and spin ``executor`` until no goal runs (at most ``timeout_s``),
-        then ``answer_s`` more for the answers to go out; False if a goal still runs."""
+        """Set ``stopping`` and spin ``executor`` until no goal has run for ``answer_s`` (a goal
+        accepted just before the stop starts late; the answers go out meanwhile), at most
+        ``timeout_s``; False if a goal still runs. Nothing is spun once the context is down,
+        and a second SIGINT meanwhile exits the process at once (its goals' threads would
+        otherwise hold the interpreter's exit)."""
         self.stopping.set()
+        context = getattr(executor, "context", None)
         deadline = time.monotonic() + timeout_s
-        while self.running and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
-        answered = time.monotonic() + answer_s
-        while time.monotonic() < answered:
-            executor.spin_once(timeout_sec=0.05)
+        quiet_since = None
+        try:
+            while time.monotonic() < deadline and (context is None or context.ok()):
+                now = time.monotonic()
+                if self.running:
+                    quiet_since = None
+                elif quiet_since is None:
+                    quiet_since = now
+                elif now - quiet_since >= answer_s:
+                    break
+                executor.spin_once(timeout_sec=0.05)
+        except KeyboardInterrupt:
+            os._exit(130)
         return self.running == 0

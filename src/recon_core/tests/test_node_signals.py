@@ -131,3 +131,29 @@ def test_stop_gives_up_on_a_goal_that_ignores_it():
     release.set()
     runner.join(1.0)
     assert goals.running == 0
+
+
+def test_stop_waits_for_a_goal_accepted_before_it_that_starts_late():
+    goals = GoalTracker()
+    ended = threading.Event()
+
+    def late_goal():
+        time.sleep(0.1)  # accepted, its execute task not yet run when the stop begins
+        goals.counted(lambda _: (time.sleep(0.5), ended.set()))("goal")
+
+    runner = threading.Thread(target=late_goal)
+    runner.start()
+    assert goals.stop(CountingExecutor(), timeout_s=5.0, answer_s=0.3)
+    assert ended.is_set()
+    runner.join(1.0)
+
+
+def test_stop_spins_nothing_once_the_context_is_down():
+    class Down:
+        def ok(self):
+            return False
+
+    executor = CountingExecutor()
+    executor.context = Down()
+    assert GoalTracker().stop(executor, timeout_s=1.0)
+    assert executor.calls == 0

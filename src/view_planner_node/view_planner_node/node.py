@@ -169,6 +169,7 @@ class ViewPlannerNode(Node):
                                    callback_group=self.group)
         self.replan_server = ActionServer(self, ReplanMission, "~/replan",
                                           self.goals.counted(self._execute_replan),
+                                          goal_callback=self._on_goal,
                                           cancel_callback=lambda _: CancelResponse.ACCEPT,
                                           callback_group=self.group)
         prefix = p("inflight_topic_prefix", "/inflight/camera").value.rstrip("/")
@@ -237,7 +238,7 @@ class ViewPlannerNode(Node):
         self.get_logger().info(f"{len(positions)} sample points from /proxy/samples")
 
     def _on_goal(self, goal):
-        return GoalResponse.ACCEPT
+        return GoalResponse.REJECT if self.goals.stopping.is_set() else GoalResponse.ACCEPT
 
     @staticmethod
     def _stamp_ns(header) -> int:
@@ -371,7 +372,9 @@ class ViewPlannerNode(Node):
         canceled = isinstance(error, PlanningError) and error.code == PlanningErrorCode.CANCELED
         if canceled and goal_handle.is_cancel_requested:
             goal_handle.canceled()
-        elif canceled:  # by self.goals.stop(), not by the client
+        elif isinstance(error, PlanningError) and self.goals.stopping.is_set():
+            # Stopped by self.goals.stop() (also while waiting for a proxy), not by the client.
+            result.error_code = int(PlanningErrorCode.CANCELED)
             result.message = f"{what} stopped: view_planner is shutting down"
             self.get_logger().warn(result.message)
             goal_handle.abort()
@@ -487,10 +490,13 @@ def main(args=None):
     except ExternalShutdownException:
         pass
     finally:
-        node.goals.stop(executor)
-        rclpy.try_shutdown()
-        executor.shutdown()
-        node.destroy_node()
+        try:
+            if not node.goals.stop(executor):
+                node.get_logger().warn("a goal was still running when the node stopped")
+        finally:
+            rclpy.try_shutdown()
+            executor.shutdown()
+            node.destroy_node()
 
 
 if __name__ == "__main__":
