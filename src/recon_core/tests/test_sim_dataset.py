@@ -342,6 +342,22 @@ def test_a_dataset_of_another_format_is_not_finished_with_this_chain(tmp_path):
     assert not (tmp_path / "scenes").exists()  # refused before anything was made
 
 
+def test_an_unfinished_dataset_of_another_format_is_not_finished_either(tmp_path):
+    started = tmp_path / "started_by_this_format"
+    started.mkdir()
+    (started / dataset.FORMAT_FILE).write_text(json.dumps({"format_version": dataset.FORMAT_VERSION}))
+    dataset._check_format(started)  # resumable
+    (started / dataset.FORMAT_FILE).write_text(json.dumps({"format_version": dataset.FORMAT_VERSION - 1}))
+    with pytest.raises(ValueError, match=f"format {dataset.FORMAT_VERSION - 1} dataset"):
+        dataset._check_format(started)
+    older = tmp_path / "started_before_format_files"
+    older.mkdir()
+    (older / "config.json").write_text("{}")
+    with pytest.raises(ValueError, match="format < 4 dataset"):
+        dataset.generate(dataset.PRESETS["tiny"](), older)
+    assert not (older / "scenes").exists()
+
+
 def test_the_image_branch_trains_on_the_dataset_and_fills_the_eval_column(tiny, tmp_path):
     from recon_core.learning.config import PRESETS as TRAIN_PRESETS
     from recon_core.learning.evaluate import evaluate_predictor

@@ -168,8 +168,20 @@ def test_pairs_come_from_overlapping_frusta():
     assert select_pairs(views) == [(0, 1)]
     crowded = ViewSet(np.array([[x, 0, 50] for x in range(8)], float),
                       np.stack([gimbal_to_optical(0, -90)] * 8), CAMERA)
-    pairs = select_pairs(crowded, ReconstructionConfig(pair_max_partners=2))
+    pairs = select_pairs(crowded, ReconstructionConfig(pair_max_partners=2, pair_wide_partners=0))
     assert (0, 1) in pairs and (0, 2) in pairs and (0, 7) not in pairs
+
+
+def test_wide_angle_partners_link_facade_views_to_nadir_ones():
+    # A nadir view and a view pitched 20 deg down (70 deg off its axis) whose ground points
+    # are 10 m apart (0.2 footprint radii), and a second such view 90 m further (1.9 radii).
+    facade = gimbal_to_optical(90, -20)
+    reach = 20 / np.tan(np.radians(20))  # horizontal distance to its ground point
+    positions = np.array([[0, 0, 50], [10 - reach, 0, 20], [100 - reach, 0, 20]], float)
+    views = ViewSet(positions, np.stack([gimbal_to_optical(0, -90), facade, facade]), CAMERA)
+    assert select_pairs(views, ReconstructionConfig(pair_wide_partners=0)) == []
+    assert select_pairs(views) == [(0, 1)]
+    assert select_pairs(views, ReconstructionConfig(pair_wide_max_centre_distance=0.1)) == []
 
 
 def test_left_right_check_drops_inconsistent_pixels():

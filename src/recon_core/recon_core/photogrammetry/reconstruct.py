@@ -47,12 +47,22 @@ class ReconstructionConfig:
 
     # --- pair selection from the recorded poses -------------------------------------------------
     pair_max_partners: int = 10
-    """Each image is matched with at most this many nearest co-visible images."""
+    """Each image is matched with at most this many nearest co-visible images whose optical
+    axes are within ``pair_max_angle_deg``."""
     pair_max_angle_deg: float = 60.0
-    """Views whose optical axes differ by more than this rarely match with SIFT."""
+    """Axis angle of the close partners: most pairs of a flight match, and best, within it."""
     pair_max_centre_distance: float = 1.0
-    """Largest distance between the two frustum-centre points, in footprint radii: beyond it
-    the images overlap too little."""
+    """Largest distance between the two frustum-centre points, in footprint radii, for the
+    close partners: beyond it the images overlap too little."""
+    pair_wide_partners: int = 10
+    """Each image is also matched with this many nearest images whose axes differ by more
+    than ``pair_max_angle_deg``: facade views (pitch 0-30 deg) match each other but reach the
+    rest of a flight only through such pairs (ground and roofs seen from both sides).
+    Without them the mapper left 29 of a 120-image plan's facade views unregistered (91
+    registered; 115 with them, 119 with every pair matched), README "Image pairs"."""
+    pair_wide_max_centre_distance: float = 1.5
+    """Largest frustum-centre distance, in footprint radii, of the wide-angle partners: of
+    all the pairs of that plan, 19 % verified between 1 and 1.5 radii, 2 % beyond."""
     ground_z: float = 0.0
     """Height (map z) of the plane the optical axes are intersected with to find what a view
     looks at; the ENU origin of a flight usually sits on the ground."""
@@ -288,9 +298,12 @@ def look_at_points(views: ViewSet, config: ReconstructionConfig) -> tuple[np.nda
 
 
 def select_pairs(views: ViewSet, config: ReconstructionConfig | None = None) -> list[tuple[int, int]]:
-    """Co-visible image pairs from the poses alone: frustum-centre points closer than the
-    footprint radius and optical axes within ``pair_max_angle_deg``; per image the
-    ``pair_max_partners`` nearest. Sorted (i < j) pairs, no duplicates."""
+    """Co-visible image pairs from the poses alone, by the distance of their frustum-centre
+    points in footprint radii: per image the ``pair_max_partners`` nearest with optical axes
+    within ``pair_max_angle_deg`` (closer than ``pair_max_centre_distance``), and the
+    ``pair_wide_partners`` nearest with axes further apart (closer than
+    ``pair_wide_max_centre_distance``), which link groups of similar views such as facade
+    and nadir ones. Sorted (i < j) pairs, no duplicates."""
     config = config or ReconstructionConfig()
     n = len(views)
     if n < 2:
@@ -299,16 +312,17 @@ def select_pairs(views: ViewSet, config: ReconstructionConfig | None = None) -> 
     radius = depth * math.tan(views.camera.half_diagonal_fov)
     distance = np.linalg.norm(centres[:, None, :] - centres[None, :, :], axis=2)
     relative = distance / (0.5 * (radius[:, None] + radius[None, :]))
+    np.fill_diagonal(relative, np.inf)
     axes = views.optical_axes
-    cos_angle = np.clip(axes @ axes.T, -1.0, 1.0)
-    ok = (relative < config.pair_max_centre_distance) & (
-        cos_angle > math.cos(math.radians(config.pair_max_angle_deg)))
-    np.fill_diagonal(ok, False)
+    close_axes = np.clip(axes @ axes.T, -1.0, 1.0) > math.cos(math.radians(config.pair_max_angle_deg))
+    tiers = ((close_axes & (relative < config.pair_max_centre_distance), config.pair_max_partners),
+             (~close_axes & (relative < config.pair_wide_max_centre_distance), config.pair_wide_partners))
     pairs = set()
-    for i in range(n):
-        candidates = np.nonzero(ok[i])[0]
-        for j in candidates[np.argsort(relative[i, candidates])][:config.pair_max_partners]:
-            pairs.add((min(i, int(j)), max(i, int(j))))
+    for ok, partners in tiers:
+        for i in range(n):
+            candidates = np.nonzero(ok[i])[0]
+            for j in candidates[np.argsort(relative[i, candidates], kind="stable")][:partners]:
+                pairs.add((min(i, int(j)), max(i, int(j))))
     return sorted(pairs)
 
 

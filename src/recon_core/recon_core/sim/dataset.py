@@ -73,11 +73,16 @@ from recon_core.sim.seeds import stream
 from recon_core.sim.trajectories import TrajectorySpec, make_trajectory
 
 log = logging.getLogger("recon.sim")
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 """2: clouds aligned to the truth before evaluation, true depth per image, pre-flight images
 and poses in every sample file, per-scene splits, thresholds from the resolution.
 3: reconstructions whose dense search range ignores two-view tie points
-(ReconstructionConfig.scene_height_min_track); the labels and Inter proxies change with it."""
+(ReconstructionConfig.scene_height_min_track); the labels and Inter proxies change with it.
+4: image pairs also between views whose axes differ by more than 60 deg
+(ReconstructionConfig.pair_wide_partners), so facade views register; labels and Inter
+proxies change with it."""
+FORMAT_FILE = "format.json"
+"""Written when a dataset is started, so an unfinished one is not finished by another chain."""
 
 
 @dataclass
@@ -635,14 +640,9 @@ def generate(config: SimConfig, out: Path, workers: int = 1, ray_address: str | 
     """Make (or finish) the dataset in ``out``; returns the manifest. A dataset of another
     format is not finished with this code's (its flights would mix two chains): ValueError."""
     out = Path(out)
-    manifest_path = out / "manifest.json"
-    if manifest_path.exists():
-        found = json.loads(manifest_path.read_text()).get("format_version")
-        if found != FORMAT_VERSION:
-            raise ValueError(f"{out} holds a format {found} dataset; this code makes format "
-                             f"{FORMAT_VERSION} (sim/dataset.py, FORMAT_VERSION): generate it "
-                             "into a new folder")
+    _check_format(out)
     (out / "logs").mkdir(parents=True, exist_ok=True)
+    (out / FORMAT_FILE).write_text(json.dumps({"format_version": FORMAT_VERSION}))
     handler = logging.FileHandler(out / "logs" / "generate.log")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     log.addHandler(handler)
@@ -663,6 +663,23 @@ def generate(config: SimConfig, out: Path, workers: int = 1, ray_address: str | 
                 "samples": sorted(entries, key=lambda e: e["file"])}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     return manifest
+
+
+def _check_format(out: Path) -> None:
+    """ValueError when ``out`` holds a dataset, finished or not, of another format."""
+    for name in ("manifest.json", FORMAT_FILE):
+        path = out / name
+        if path.exists():
+            found = json.loads(path.read_text()).get("format_version")
+            break
+    else:
+        if not (out / "config.json").exists():
+            return  # a new dataset
+        found = "< 4"  # unfinished, started before the format file was written
+    if found != FORMAT_VERSION:
+        raise ValueError(f"{out} holds a format {found} dataset; this code makes format "
+                         f"{FORMAT_VERSION} (sim/dataset.py, FORMAT_VERSION): generate it "
+                         "into a new folder")
 
 
 def _versions() -> dict:
