@@ -59,7 +59,7 @@ class ReconstructionConfig:
     than ``pair_max_angle_deg``: facade views (pitch 0-30 deg) match each other but reach the
     rest of a flight only through such pairs (ground and roofs seen from both sides).
     Without them the mapper left 29 of a 120-image plan's facade views unregistered (91
-    registered; 115 with them, 119 with every pair matched), README "Image pairs"."""
+    registered; 115 with them, 119 with every pair matched), README "Format 4"."""
     pair_wide_max_centre_distance: float = 1.5
     """Largest frustum-centre distance, in footprint radii, of the wide-angle partners: of
     all the pairs of that plan, 19 % verified between 1 and 1.5 radii, 2 % beyond."""
