@@ -18,6 +18,7 @@ from helpers import touching_houses_on_terrain
 
 from recon_core.data import DEN_HAAG
 from recon_core.sim import dataset
+from recon_core.sim.check import check
 from recon_core.sim.scenes import GROUND, VEGETATION
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
@@ -113,8 +114,10 @@ def test_labels_rank_with_the_smith_baseline_on_the_oblique_flight(tiny):
 
 def test_a_second_run_resumes_and_a_lost_file_comes_back_identical(tiny):
     out, manifest, first_seconds = tiny
+    assert json.loads((out / dataset.FORMAT_FILE).read_text()) == {"format_version": dataset.FORMAT_VERSION}
     lost = out / manifest["samples"][0]["file"]
     lost.unlink()
+    (out / "manifest.json").unlink()  # unfinished: format.json alone lets it resume
     started = time.monotonic()
     again = dataset.generate(dataset.PRESETS["tiny"](), out)
     assert time.monotonic() - started < 0.5 * first_seconds
@@ -340,6 +343,15 @@ def test_a_dataset_of_another_format_is_not_finished_with_this_chain(tmp_path):
     with pytest.raises(ValueError, match=f"format {dataset.FORMAT_VERSION - 1} dataset"):
         dataset.generate(dataset.PRESETS["tiny"](), tmp_path)
     assert not (tmp_path / "scenes").exists()  # refused before anything was made
+
+
+def test_check_refuses_a_dataset_of_another_format(tiny, tmp_path):
+    out, manifest, _ = tiny
+    assert not [p for p in check(out).problems if "format" in p]
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "manifest.json").write_text(json.dumps({**manifest, "format_version": dataset.FORMAT_VERSION - 1}))
+    assert any(f"format {dataset.FORMAT_VERSION - 1}" in p for p in check(old).problems)
 
 
 def test_an_unfinished_dataset_of_another_format_is_not_finished_either(tmp_path):

@@ -174,14 +174,32 @@ def test_pairs_come_from_overlapping_frusta():
 
 def test_wide_angle_partners_link_facade_views_to_nadir_ones():
     # A nadir view and a view pitched 20 deg down (70 deg off its axis) whose ground points
-    # are 10 m apart (0.2 footprint radii), and a second such view 90 m further (1.9 radii).
+    # are 10 m apart (0.2 footprint radii), and a second such view whose ground point lies
+    # 1.7 radii from the nadir view's and 1.4 from the first facade view's: too far for a
+    # wide partner, and, with the same axis as that view, for a close one.
     facade = gimbal_to_optical(90, -20)
     reach = 20 / np.tan(np.radians(20))  # horizontal distance to its ground point
-    positions = np.array([[0, 0, 50], [10 - reach, 0, 20], [100 - reach, 0, 20]], float)
+    positions = np.array([[0, 0, 50], [10 - reach, 0, 20], [80 - reach, 0, 20]], float)
     views = ViewSet(positions, np.stack([gimbal_to_optical(0, -90), facade, facade]), CAMERA)
     assert select_pairs(views, ReconstructionConfig(pair_wide_partners=0)) == []
     assert select_pairs(views) == [(0, 1)]
     assert select_pairs(views, ReconstructionConfig(pair_wide_max_centre_distance=0.1)) == []
+
+
+def test_each_image_takes_its_nearest_wide_partners_up_to_the_cap():
+    # Ground points along x: nadir views at 0 and 35 m, facade views at 5 and -25 m. Each
+    # view's nearest wide partner is the nadir view at 0 or the facade view at 5; only with
+    # two partners each does the facade view at -25 m reach the nadir view at 35 m (60 m
+    # apart, 1.3 radii).
+    reach = 20 / np.tan(np.radians(20))
+    positions = np.array([[0, 0, 50], [35, 0, 50], [5 - reach, 0, 20], [-25 - reach, 0, 20]], float)
+    rotations = np.stack([gimbal_to_optical(0, -90)] * 2 + [gimbal_to_optical(90, -20)] * 2)
+    views = ViewSet(positions, rotations, CAMERA)
+    close = {(0, 1), (2, 3)}
+    one = set(select_pairs(views, ReconstructionConfig(pair_wide_partners=1))) - close
+    assert one == {(0, 2), (0, 3), (1, 2)}
+    two = set(select_pairs(views, ReconstructionConfig(pair_wide_partners=2))) - close
+    assert two == one | {(1, 3)}
 
 
 def test_left_right_check_drops_inconsistent_pixels():

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from recon_core.metrics import spearman
+from recon_core.sim.dataset import FORMAT_VERSION
 
 REQUIRED_ARRAYS = ("points", "normals", "view_positions", "view_quaternions", "camera",
                    "incidence_indptr", "incidence_views", "accuracy_target", "completeness_target",
@@ -111,6 +112,9 @@ def check(directory: Path, min_coverage_rho: float = 0.2, min_coverage_gain: flo
                                "(`recon sim generate` resumes it)")
         return result
     manifest = json.loads(manifest_path.read_text())
+    if manifest.get("format_version") != FORMAT_VERSION:
+        result.problems.append(f"the dataset is format {manifest.get('format_version')}; this code "
+                               f"makes and trains on format {FORMAT_VERSION} (sim/dataset.py)")
     result.problems += [f"half-written file left behind: {p.relative_to(directory)}"
                         for p in sorted(directory.rglob("*.partial.npz"))]
     grouped: dict[str, list[dict]] = defaultdict(list)

@@ -10,7 +10,10 @@ interrupted run resumes where it stopped. Jobs run sequentially, on local proces
 
 Layout of the output directory::
 
+    format.json                    the dataset format, written when the dataset is started
+    config.json                    the SimConfig it is made with
     manifest.json                  config, versions, one entry per sample file, checksums
+                                   (written last: the dataset is finished)
     logs/generate.log
     scenes/<scene>/scene.ply, materials.npy, truth_samples.npz, proxy_<level>.ply
     flights/<scene>/<trajectory>/images/*.png, depth/*.npz (true z-depth, float16, 0 = sky),
@@ -80,7 +83,8 @@ and poses in every sample file, per-scene splits, thresholds from the resolution
 (ReconstructionConfig.scene_height_min_track); the labels and Inter proxies change with it.
 4: image pairs also between views whose axes differ by more than 60 deg
 (ReconstructionConfig.pair_wide_partners), so facade views register; labels and Inter
-proxies change with it."""
+proxies change with it (the close partners' ties are also broken in a stable order now,
+which changes some pairs of noise-free grids)."""
 FORMAT_FILE = "format.json"
 """Written when a dataset is started, so an unfinished one is not finished by another chain."""
 
@@ -609,7 +613,8 @@ def _call(fn: Callable, args: tuple):
 
 WORKER_SECONDS_PER_IMAGE = 2.2
 """Measured on the 2-core build machine over the whole earlier default dataset (8,755 images
-at 640 x 480, README): render, reconstruct, evaluate and label, per image and worker."""
+at 640 x 480, README): render, reconstruct, evaluate and label, per image and worker. That
+was format 2; format 4 matches up to twice the image pairs, and is not measured yet."""
 
 
 def describe(config: SimConfig, workers: int = 1) -> str:
@@ -642,7 +647,7 @@ def generate(config: SimConfig, out: Path, workers: int = 1, ray_address: str | 
     out = Path(out)
     _check_format(out)
     (out / "logs").mkdir(parents=True, exist_ok=True)
-    (out / FORMAT_FILE).write_text(json.dumps({"format_version": FORMAT_VERSION}))
+    _write_json_atomically(out / FORMAT_FILE, {"format_version": FORMAT_VERSION})
     handler = logging.FileHandler(out / "logs" / "generate.log")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     log.addHandler(handler)
@@ -661,8 +666,15 @@ def generate(config: SimConfig, out: Path, workers: int = 1, ray_address: str | 
                 "threshold_m": config.threshold_m, "reference_gsd_m": config.reference_gsd_m,
                 "versions": _versions(), "seconds": time.perf_counter() - started,
                 "samples": sorted(entries, key=lambda e: e["file"])}
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    _write_json_atomically(out / "manifest.json", manifest)
     return manifest
+
+
+def _write_json_atomically(path: Path, data: dict) -> None:
+    """Write through a partial file and a rename, so a kill leaves the old file or none."""
+    partial = path.with_suffix(".partial.json")
+    partial.write_text(json.dumps(data, indent=1))
+    partial.replace(path)
 
 
 def _check_format(out: Path) -> None:
@@ -670,7 +682,11 @@ def _check_format(out: Path) -> None:
     for name in ("manifest.json", FORMAT_FILE):
         path = out / name
         if path.exists():
-            found = json.loads(path.read_text()).get("format_version")
+            try:
+                found = json.loads(path.read_text()).get("format_version")
+            except (json.JSONDecodeError, AttributeError) as error:
+                raise ValueError(f"{path} is unreadable ({error}): generate the dataset into a "
+                                 "new folder") from error
             break
     else:
         if not (out / "config.json").exists():
