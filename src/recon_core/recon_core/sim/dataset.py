@@ -82,10 +82,9 @@ and poses in every sample file, per-scene splits, thresholds from the resolution
 3: reconstructions whose dense search range ignores two-view tie points
 (ReconstructionConfig.scene_height_min_track); the labels and Inter proxies change with it.
 4: image pairs also between views whose axes differ by more than 60 deg
-(ReconstructionConfig.pair_wide_partners), so facade views register, and dense pairs whose
-disparities lie far from 0 searched instead of skipped; labels and Inter proxies change
-with it (the close partners' ties are also broken in a stable order now, which changes some
-pairs of noise-free grids)."""
+(ReconstructionConfig.pair_wide_partners), so facade views register; labels and Inter
+proxies change with it (the close partners' ties are also broken in a stable order now,
+which changes some pairs of noise-free grids)."""
 FORMAT_FILE = "format.json"
 """Written when a dataset is started, so an unfinished one is not finished by another chain."""
 
