@@ -267,29 +267,6 @@ def test_dense_depth_of_a_fronto_parallel_plane_is_unbiased(baseline):
     assert np.median(np.abs(refined)) < 0.03
 
 
-def test_a_pair_whose_disparities_lie_far_from_zero_is_still_searched():
-    """Two nadir views of textured ground 40 m below, 45 m apart (25 % overlap): every
-    disparity is about 320 px on 400-px rows, further from 0 than SGBM can search; the right
-    image is moved by the range's start, and the pair gives points on the ground."""
-    camera = CameraModel.from_hfov(400, 300, 70.0)
-    ground = scenes.ground_plane((-80, -80, 80, 80), max_edge=8.0)
-    scene = scenes.SimScene("plane", "test", 0, ground, np.full(len(ground.faces), scenes.GROUND, np.int8),
-                            [], scenes.DEFAULT_ORIGIN, (-80.0, -80.0, 80.0, 80.0))
-    renderer = Renderer(scene)
-    views = ViewSet(np.array([[0.0, 0.0, 40.0], [45.0, 0.0, 40.0]]),
-                    np.stack([gimbal_to_optical(0.0, -90.0)] * 2), camera)
-    images = []
-    for k in range(2):
-        rgb = renderer.render(views.positions[k], views.rotations[k], camera, np.random.default_rng(k)).image
-        images.append((cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), np.zeros(rgb.shape[:2], bool)))
-    shared = np.column_stack([np.random.default_rng(0).uniform(16, 30, (100, 1)),
-                              np.random.default_rng(1).uniform(-10, 10, (100, 1)), np.zeros((100, 1))])
-    points = stereo_pair(views, 0, 1, shared, *images, ReconstructionConfig())
-    assert len(points) > 0.1 * camera.width * camera.height  # the overlap is 25 % of the image
-    assert np.median(np.abs(points[:, 2])) < 0.05  # on the ground: the move is undone
-    assert 15 < np.median(points[:, 0]) < 31  # between the two views, where they overlap
-
-
 def test_two_view_strays_do_not_set_the_dense_height_range():
     # Ground tie points, a few roof points 15 m up, and two-view strays far below the ground
     # (as near-parallel rays triangulate them on Den Haag flights).

@@ -909,16 +909,10 @@ def stereo_pair(views: ViewSet, i: int, j: int, shared: np.ndarray, left, right,
     min_disp = int(math.floor(low))
     num_disp = int(min(config.max_num_disparities, 16 * math.ceil(max(high - min_disp, 16) / 16)))
     row_length = cam.height if vertical else cam.width
-    if num_disp > 0.7 * row_length:  # the search is wider than the rows: SGBM cannot allocate
+    if max(abs(min_disp), abs(min_disp + num_disp), num_disp) > 0.7 * row_length:
+        # The views barely overlap once rectified, or the search is wider than the rows
+        # (SGBM then fails to allocate: seen on 320 x 240 images with negative disparities)
         return np.zeros((0, 3))
-    shift = 0
-    if max(abs(min_disp), abs(min_disp + num_disp)) > 0.7 * row_length:
-        # A search this far from 0 (converging pairs: -300 to -400 px on 640 x 480 images)
-        # leaves SGBM too few columns; such pairs were skipped. Search from 0 on a right
-        # image moved by the range's start instead (README, "Format 4").
-        shift, min_disp = min_disp, 0
-        p2 = p2.copy()
-        p2[axis, 2] += shift  # the right image's x (or y) moves: disparities become d - shift
 
     grey_i, sky_i = left
     grey_j, _ = right
@@ -951,7 +945,7 @@ def stereo_pair(views: ViewSet, i: int, j: int, shared: np.ndarray, left, right,
     valid = (disp > min_disp) & (disp < min_disp + num_disp - 1) & inside & ~sky
     if not valid.any():
         return np.zeros((0, 3))
-    xyz_rect = cv2.reprojectImageTo3D(disp + np.float32(shift), q)[valid].astype(np.float64)  # q: unmoved
+    xyz_rect = cv2.reprojectImageTo3D(disp, q)[valid].astype(np.float64)
     # Rectified frame of camera i -> camera i -> map.
     points = (xyz_rect @ r1) @ rot_i.T + views.positions[i]
     depth = (points - views.positions[i]) @ rot_i[:, 2]
