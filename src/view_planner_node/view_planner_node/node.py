@@ -351,7 +351,11 @@ class ViewPlannerNode(Node):
 
     @staticmethod
     def _mission_key(positions: np.ndarray) -> bytes:
-        """A mission's viewpoints as they cross the interface (float32), to the centimetre."""
+        """A mission's viewpoints as they cross the interface (float32), to the centimetre.
+        Positions only, on purpose: a re-plan takes the views from its goal and only the
+        request (planner, predictor, constraints) from here, so a mission flown through a
+        plan's positions with its cameras turned is re-planned as that plan
+        (test_replanning_in_flight_replaces_the_rest_and_the_vehicle_flies_it)."""
         return np.round(np.asarray(positions, np.float32).astype(np.float64), 2).tobytes()
 
     def _remember(self, views: ViewSet, request: PlanRequest) -> None:
