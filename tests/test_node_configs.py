@@ -9,6 +9,7 @@ import yaml
 from ros_helpers import REPO
 
 from recon_core.graph_launcher import NODE_MODULES
+from recon_core.prediction.predictors import PREDICTOR_OPTION_PARAMETERS
 
 DECLARATION = re.compile(r"""\bp\(\s*["'](\w+)["']""")
 
@@ -16,7 +17,11 @@ DECLARATION = re.compile(r"""\bp\(\s*["'](\w+)["']""")
 def declared_parameters(node_name: str) -> set[str]:
     module = NODE_MODULES[node_name]
     source = (REPO / "src" / module.split(".")[0] / module.replace(".", "/")).with_suffix(".py")
-    return set(DECLARATION.findall(source.read_text()))
+    text = source.read_text()
+    names = set(DECLARATION.findall(text))
+    if "options_from_parameters(lambda name, default: p(name, default).value)" in text:
+        names |= set(PREDICTOR_OPTION_PARAMETERS)  # declared by name from that table
+    return names
 
 
 def parameter_files() -> list[Path]:
@@ -36,6 +41,12 @@ def test_parameter_files_use_declared_names(path):
         assert not unknown, f"{path}: {name} does not declare {sorted(unknown)}"
         checked += 1
     assert checked >= 1
+
+
+def test_both_predicting_nodes_take_the_same_predictor_options():
+    """view_planner predicts in-process: it must load the weights recon_predictor is given."""
+    for node in ("recon_predictor", "view_planner"):
+        assert set(PREDICTOR_OPTION_PARAMETERS) <= declared_parameters(node), node
 
 
 def test_declarations_are_found():

@@ -1,6 +1,7 @@
-"""view_planner in its own process, stopped by SIGINT (as `ros2 launch` and `recon graph` stop
-it) while it is planning: it answers the goal (aborted, shutting down) and exits at once and
-cleanly, instead of finishing the plan first."""
+"""view_planner in its own process: stopped by SIGINT (as `ros2 launch` and `recon graph` stop
+it) while it is planning, it answers the goal (aborted, shutting down) and exits at once and
+cleanly, instead of finishing the plan first; and its learned predictor loads the weights
+file it is given."""
 
 from __future__ import annotations
 
@@ -70,3 +71,55 @@ def test_sigint_during_a_plan_stops_the_process_within_seconds(isolated_ros, tmp
     assert answer.result().status == GoalStatus.STATUS_ABORTED
     assert answer.result().result.error_code == PlanAcquisition.Result.CANCELED
     assert "shutting down" in answer.result().result.message
+
+
+@pytest.mark.timeout(120)
+def test_the_learned_predictor_plans_with_the_weights_file_it_is_given(isolated_ros, tmp_path):
+    """view_planner loads `weights` as recon_predictor does: a missing file makes a plan with
+    the learned predictor fail with PREDICTOR_FAILED naming it (the shipped file would plan)."""
+    import rclpy
+    from rclpy.action import ActionClient
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    from recon_interfaces.action import PlanAcquisition
+    from recon_interfaces.msg import ProxyMesh
+
+    missing = tmp_path / "not_trained.pt"
+    planner = NodeProcess("view_planner_node.node", tmp_path / "view_planner.log",
+                          {"sample_spacing": 5.0, "tour_time_limit_s": 0.2, "weights": str(missing)})
+    node = rclpy.create_node("view_planner_weights_test", context=isolated_ros)
+    executor = SingleThreadedExecutor(context=isolated_ros)
+    executor.add_node(node)
+    try:
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        mesh = trimesh.util.concatenate([
+            trimesh.creation.box((80, 80, 1)).apply_translation([0, 0, 0.5]),
+            trimesh.creation.box((14, 14, 24)).apply_translation([-12, 0, 13])])
+        node.create_publisher(ProxyMesh, "/proxy/mesh", latched).publish(fill_mesh(ProxyMesh(), mesh))
+        action = ActionClient(node, PlanAcquisition, "/view_planner/plan")
+        assert action.wait_for_server(timeout_sec=60.0), planner.output()
+        goal = PlanAcquisition.Goal(planner="oblique", predictor="learned", min_altitude=5.0,
+                                    max_altitude=80.0, flight_altitude=40.0)
+        answer = None
+        deadline = time.monotonic() + 60.0
+        while answer is None and time.monotonic() < deadline:
+            sent = action.send_goal_async(goal)
+            executor.spin_until_future_complete(sent, timeout_sec=10.0)
+            handle = sent.result()
+            if handle is None or not handle.accepted:
+                time.sleep(0.5)
+                continue
+            result = handle.get_result_async()
+            executor.spin_until_future_complete(result, timeout_sec=60.0)
+            answer = result.result().result
+            if answer.error_code == PlanAcquisition.Result.NO_PROXY:  # before the proxy arrived
+                answer = None
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        planner.stop()
+    assert answer is not None, planner.output()
+    assert answer.error_code == PlanAcquisition.Result.PREDICTOR_FAILED, answer.message
+    assert str(missing) in answer.message, answer.message

@@ -131,7 +131,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
         from recon_core.prediction.image_branch import load_preflight_dir
 
         preflight = load_preflight_dir(args.preflight_dir)
-    context = PlanningContext(scene.mesh, samples, preflight=preflight)
+    options = PredictorOptions(weights=str(args.weights or ""), image_weights=str(args.image_weights or ""))
+    context = PlanningContext(scene.mesh, samples, preflight=preflight, options=options)
     result = plan_acquisition(context, request)
     scores = result.values
     stats = {"planner": args.planner, "predictor": args.predictor, "parameters": parameters,
@@ -428,6 +429,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="; ".join(f"{e.name}: {e.description}" for e in PLANNERS.values()))
     plan.add_argument("--predictor", default="smith", choices=sorted(PREDICTORS),
                       help="scores the plan (and guides planners that use one)")
+    plan.add_argument("--weights", type=Path, default=None,
+                      help="weights file of the learned predictor (default: the shipped one)")
+    plan.add_argument("--image-weights", type=Path, default=None,
+                      help="weights file of learned_images (default: the shipped one)")
     plan.add_argument("--preflight-dir", type=Path, default=None,
                       help="pre-flight folder (recorded.json + images/) for --predictor learned_images")
     plan.add_argument("--altitude", type=float, default=60.0, help="grid flight altitude (m)")

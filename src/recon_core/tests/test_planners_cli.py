@@ -44,6 +44,17 @@ def test_plan_iterative_within_the_image_budget_writes_per_point_values(tmp_path
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no staging left
 
 
+def test_plan_with_a_missing_weights_file_names_it_and_writes_nothing(tmp_path):
+    """--weights reaches the learned predictor: the shipped file would plan."""
+    write_scene(tmp_path / "proxy.ply")
+    missing = tmp_path / "not_trained.pt"
+    done = run_cli("plan", "--proxy", tmp_path / "proxy.ply", "--predictor", "learned",
+                   "--weights", missing, "--min-altitude", 5, "--spacing", 6, "--tour-time", 0.2,
+                   "--out", tmp_path / "plan")
+    assert done.returncode != 0 and str(missing) in done.stderr, done.stderr
+    assert not (tmp_path / "plan").exists()
+
+
 def test_plan_bad_parameters_fail_cleanly_and_write_nothing(tmp_path):
     write_scene(tmp_path / "proxy.ply")
     out = tmp_path / "plan"

@@ -29,11 +29,12 @@ from recon_core.geometry.visibility import VisibilityConfig
 from recon_core.msgconv import camera_to_dict, float32_field, mesh_from_msg, read_flat, uint32_field
 from recon_core.node_signals import spin_until_signalled
 from recon_core.prediction.predictors import (
+    PREDICTOR_OPTION_PARAMETERS,
     PREDICTORS,
     PredictionEngine,
-    PredictorOptions,
     RequestLimits,
     default_predictor,
+    options_from_parameters,
     parse_request,
 )
 from recon_interfaces.msg import ProxyMesh, ReconstructabilityMap, SamplePoints
@@ -44,25 +45,19 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
 
 
 PARAMETER_DESCRIPTIONS = {
-    "batch_size": "points per inference batch",
     "crop_size": "crop of the proxy file (m); 0 = whole",
     "default_predictor": "predictor for requests that leave theirs empty",
-    "device": "torch device (auto, cpu, cuda)",
-    "image_weights": "learned_images weights file; empty = the shipped model",
     "max_point_views": "most point-view pairs in one request",
     "max_points": "most points in one request",
     "max_range": "visibility range (m)",
     "max_range_limit": "largest max_range a request may ask (m)",
     "max_views": "most views in one request",
     "occlusion_offset": "occlusion ray offset from the surface (m)",
-    "precision": "fp32, bf16 or auto",
     "preflight_dir": "pre-flight folder (recorded.json + images/) for use_images; empty = none",
     "proxy_path": "proxy file to load when no /proxy/mesh arrives",
     "sample_seed": "seed of the sample points",
     "sample_spacing": "spacing of the proxy sample points (m)",
-    "target": "the learned output served (completeness or accuracy)",
-    "threads": "torch CPU threads; 0 = default",
-    "weights": "learned weights file; empty = the shipped model",
+    **PREDICTOR_OPTION_PARAMETERS,
 }
 """What each parameter means (its descriptor); config/*.yaml says more."""
 
@@ -85,14 +80,7 @@ class ReconPredictorNode(Node):
             max_range_limit=p("max_range_limit", RequestLimits.max_range_limit).value)
         visibility = VisibilityConfig(max_range=p("max_range", 120.0).value,
                                       occlusion_offset=p("occlusion_offset", 0.05).value)
-        defaults = PredictorOptions()
-        options = PredictorOptions(
-            weights=p("weights", defaults.weights).value, device=p("device", defaults.device).value,
-            batch_size=p("batch_size", defaults.batch_size).value,
-            threads=p("threads", defaults.threads).value,
-            precision=p("precision", defaults.precision).value,
-            target=p("target", defaults.target).value,
-            image_weights=p("image_weights", defaults.image_weights).value)
+        options = options_from_parameters(lambda name, default: p(name, default).value)
         self.default_predictor = p("default_predictor", "").value or default_predictor()
         self.engine = PredictionEngine(visibility=visibility, limits=limits, options=options)
         preflight_dir = p("preflight_dir", "").value

@@ -31,6 +31,16 @@
     # A goal that arrives before the first proxy, or while one is being prepared, waits this
     # long for it (s), then answers NO_PROXY.
     proxy_wait_s: 60.0
+    # The learned predictors run in-process, with the same options as recon_predictor's (give
+    # both the same weights): weights file ("" = the shipped model), torch device (cpu, cuda,
+    # auto), points per chunk, torch threads (0 = default), fp32, bf16 or auto, and which
+    # output `learned` plans with.
+    weights: ""
+    device: auto
+    batch_size: 2048
+    threads: 0
+    precision: auto
+    target: completeness
     # Predictor learned_images (goals that name it): its weights file ("" = the shipped
     # learned_images.pt) and the pre-flight folder (recorded.json and images/00000.png ...)
     # it reads at start-up and again with each new proxy (proxy_builder's stream mode writes

@@ -55,7 +55,11 @@ from recon_core.planning.parameters import parse_parameters_text
 from recon_core.planning.pipeline import PLANNERS, score_views
 from recon_core.planning.tour import TourConfig
 from recon_core.prediction.inflight_images import InflightImages
-from recon_core.prediction.predictors import IMAGE_PREDICTORS, PredictorOptions
+from recon_core.prediction.predictors import (
+    IMAGE_PREDICTORS,
+    PREDICTOR_OPTION_PARAMETERS,
+    options_from_parameters,
+)
 from recon_interfaces.action import PlanAcquisition, ReplanMission
 from recon_interfaces.msg import ProxyMesh, SamplePoints, ViewpointArray
 
@@ -89,7 +93,6 @@ PARAMETER_DESCRIPTIONS = {
     "min_altitude": "default altitude band floor (m)",
     "min_distance_to_proxy": "default clearance from the proxy (m)",
     "oblique_pitch_deg": "default oblique pitch (deg)",
-    "image_weights": "learned_images weights file; empty = the shipped model",
     "planner_parameters": "planner parameters by planner, a YAML mapping",
     "preflight_dir": "pre-flight folder (recorded.json + images/) for learned_images; empty = none",
     "proxy_wait_s": "how long a goal waits for a first proxy, or one being prepared (s)",
@@ -99,6 +102,7 @@ PARAMETER_DESCRIPTIONS = {
     "side_overlap": "default side overlap (0..1)",
     "speed": "cruise speed for time estimates (m/s)",
     "tour_time_limit_s": "tour solver time budget (s)",
+    **PREDICTOR_OPTION_PARAMETERS,
 }
 """What each parameter means (its descriptor); config/*.yaml says more."""
 
@@ -132,7 +136,7 @@ class ViewPlannerNode(Node):
         self.tour = TourConfig(time_limit_s=p("tour_time_limit_s", 0.8).value)
         self.geofence = polygon_from_flat(p("geofence", [0.0]).value)
         self.proxy_wait_s = p("proxy_wait_s", 60.0).value
-        self.predictor_options = PredictorOptions(image_weights=p("image_weights", "").value)
+        self.predictor_options = options_from_parameters(lambda name, default: p(name, default).value)
         self.loaded_predictors = {}  # shared by every context: the weights are read once
         self.preflight, self.preflight_watcher = None, None
         preflight_dir = p("preflight_dir", "").value

@@ -57,6 +57,28 @@ class PredictorOptions:
     (recon_core/prediction/models/learned_images.pt)."""
 
 
+PREDICTOR_OPTION_PARAMETERS = {
+    "batch_size": "points per inference batch",
+    "device": "torch device (auto, cpu, cuda)",
+    "image_weights": "learned_images weights file; empty = the shipped model",
+    "precision": "fp32, bf16 or auto",
+    "target": "the learned output served (completeness or accuracy)",
+    "threads": "torch CPU threads; 0 = default",
+    "weights": "learned weights file; empty = the shipped model",
+}
+"""The ROS parameters (name: description) that set :class:`PredictorOptions` in every node
+that predicts (recon_predictor, and view_planner, which predicts in-process), so that both
+load the same weights the same way."""
+
+
+def options_from_parameters(get: Callable[[str, object], object]) -> PredictorOptions:
+    """PredictorOptions from ``get(name, default)``, a node's parameter lookup, over the
+    names of PREDICTOR_OPTION_PARAMETERS."""
+    defaults = PredictorOptions()
+    return PredictorOptions(**{name: get(name, getattr(defaults, name))
+                               for name in PREDICTOR_OPTION_PARAMETERS})
+
+
 @dataclass(frozen=True)
 class PredictorEntry:
     name: str
