@@ -16,6 +16,7 @@ from shapely.geometry import box
 from recon_core.geometry.camera import CameraModel, ViewSet
 from recon_core.geometry.frames import gimbal_to_optical, look_at
 from recon_core.photogrammetry.reconstruct import (
+    Reconstruction,
     ReconstructionConfig,
     detect_sky,
     fuse_points,
@@ -486,3 +487,21 @@ def test_aligned_precision_of_a_noisy_pose_flight_comes_close_to_exact_poses(lab
     assert noisy < exact - 0.1
     assert aligned > exact - 0.05
     assert np.linalg.norm(alignment.offset_m) > 0.05
+
+
+def test_a_reconstruction_is_judged_by_its_dense_cloud_only_when_that_is_the_denser():
+    """A dense stage that fused fewer points than the tie points failed: the tie points are
+    what the labels, the Inter proxy and the planner scores then use."""
+    camera = CameraModel.from_hfov(320, 240, 60.0)
+    views = ViewSet(np.zeros((1, 3)), np.eye(3)[None], camera)
+
+    def made(sparse: int, dense: int) -> Reconstruction:
+        rng = np.random.default_rng(sparse + dense)
+        return Reconstruction(rng.random((sparse, 3)), np.full(sparse, 2), np.zeros(sparse),
+                              rng.random((dense, 3)), views, np.ones(1, bool))
+
+    for sparse, dense, judged in ((1975, 10, "sparse"), (1975, 0, "sparse"), (1975, 1975, "sparse"),
+                                  (1975, 44588, "dense")):
+        reconstruction = made(sparse, dense)
+        expected = reconstruction.sparse_points if judged == "sparse" else reconstruction.dense_points
+        assert reconstruction.evaluated_points is expected, (sparse, dense)

@@ -238,6 +238,15 @@ class Reconstruction:
     def num_registered(self) -> int:
         return int(np.count_nonzero(self.registered))
 
+    @property
+    def evaluated_points(self) -> np.ndarray:
+        """The cloud the reconstruction is judged by (labels, Inter proxies, planner scores):
+        the dense cloud, unless it holds no more points than the tie points. A dense stage
+        that fused fewer points than the sparse one failed (a 20-view flight fused 10 from
+        44,588 raw ones against 1,975 tie points, README "Format 5"), and the tie points
+        describe the scene better."""
+        return self.dense_points if len(self.dense_points) > len(self.sparse_points) else self.sparse_points
+
 
 # ------------------------------------------------------------------------------------------------
 # Geometry helpers

@@ -242,7 +242,7 @@ class StreamProxyBuilder:
             extent = (float(low[0]), float(low[1]), float(high[0]), float(high[1]))
         result = reconstruct([f[1] for f in frames], views, workdir, self.config.reconstruction,
                              progress=progress, dense_extent=extent)
-        points = result.dense_points if len(result.dense_points) else result.sparse_points
+        points = result.evaluated_points
         if extent is not None:
             points = points[inside_extent(points, extent)]
         if len(points) == 0:

@@ -76,7 +76,7 @@ from recon_core.sim.seeds import stream
 from recon_core.sim.trajectories import TrajectorySpec, make_trajectory
 
 log = logging.getLogger("recon.sim")
-FORMAT_VERSION = 4
+FORMAT_VERSION = 5
 """2: clouds aligned to the truth before evaluation, true depth per image, pre-flight images
 and poses in every sample file, per-scene splits, thresholds from the resolution.
 3: reconstructions whose dense search range ignores two-view tie points
@@ -84,7 +84,10 @@ and poses in every sample file, per-scene splits, thresholds from the resolution
 4: image pairs also between views whose axes differ by more than 60 deg
 (ReconstructionConfig.pair_wide_partners), so facade views register; labels and Inter
 proxies change with it (the close partners' ties are also broken in a stable order now,
-which changes some pairs of noise-free grids)."""
+which changes some pairs of noise-free grids).
+5: a reconstruction is judged by its dense cloud only when that holds more points than its
+tie points (Reconstruction.evaluated_points; before: whenever it held any); the labels and
+Inter proxies of flights whose dense stage fused fewer points change with it."""
 FORMAT_FILE = "format.json"
 """Written when a dataset is started, so an unfinished one is not finished by another chain."""
 
@@ -283,8 +286,7 @@ def _inter_proxy(out: Path, scene: SimScene, config: SimConfig) -> trimesh.Trime
     """Mesh of the reconstruction of a rapid, sparse oblique pre-flight (paper: Inter)."""
     flight = out / "flights" / scene.name / config.preflight.name
     reconstruction = fly_and_reconstruct(flight, scene, config.preflight, config)
-    points = reconstruction.dense_points if len(reconstruction.dense_points) else \
-        reconstruction.sparse_points
+    points = reconstruction.evaluated_points
     try:
         return proxy_from_points(points[inside_extent(points, scene.extent)], ground_z=scene.ground_z)
     except ValueError as error:
@@ -425,8 +427,7 @@ def label_flight(out: Path, scene_spec: SceneSpec, spec: TrajectorySpec, config:
     views = load_views(flight / "views.json")
     truth_file = np.load(_scene_dir(out, scene_spec) / "truth_samples.npz")
     truth_path = flight / "truth.npz"
-    points = reconstruction.dense_points if len(reconstruction.dense_points) else \
-        reconstruction.sparse_points
+    points = reconstruction.evaluated_points
     points = points[inside_extent(points, scene.extent)]  # the ground beyond is not the scene
     if len(points) > config.max_evaluated_points:
         keep = np.random.default_rng(config.seed).choice(len(points), config.max_evaluated_points,

@@ -238,7 +238,7 @@ def score_flight(directory: Path, scene, truth_samples: np.ndarray, sim: SimConf
     so a second call only scores again."""
     reconstruction = reconstruct_flight(directory, scene, sim)
     views = load_views(directory / "views.json")
-    points = reconstruction.dense_points if len(reconstruction.dense_points) else reconstruction.sparse_points
+    points = reconstruction.evaluated_points
     points = points[inside_extent(points, scene.extent)]
     alignment = align_to_truth(points, scene.mesh, seed=sim.seed)
     truth = evaluate(alignment.apply(points), scene.mesh, truth_samples, threshold)
