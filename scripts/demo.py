@@ -101,11 +101,10 @@ def run(args: argparse.Namespace) -> dict:
     from std_srvs.srv import Trigger
 
     from recon_core.flight.mavlink_client import free_udp_port
-    from recon_core.flight.mission import safe_takeoff_point
     from recon_core.geometry.frames import enu_to_geodetic
     from recon_core.graph_launcher import NodeGraph, read_graph_config
     from recon_core.msgconv import mesh_from_msg, viewpoints_from_msg
-    from recon_core.planning.constraints import SafetyChecker
+    from recon_core.planning.constraints import SafetyChecker, safe_takeoff_point
     from recon_core.planning.oblique import ObliqueGridConfig, plan_oblique_grid
     from recon_core.sim.dataset import build_scene, load_sim_scene
     from recon_core.sim.planner_eval import PlannerEvalConfig, scene_spec

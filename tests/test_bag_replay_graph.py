@@ -16,7 +16,7 @@ import trimesh
 from ros_helpers import NodeProcess, wait_for
 
 from recon_core.msgconv import mesh_from_msg, viewpoints_from_msg
-from recon_core.planning.constraints import FlightConstraints, SafetyChecker
+from recon_core.planning.constraints import FlightConstraints, SafetyChecker, safe_takeoff_point
 from recon_core.sim.dataset import load_sim_scene
 from recon_core.sim.planner_eval import scene_spec
 
@@ -84,6 +84,10 @@ def test_a_preflight_bag_replayed_through_the_graph_yields_a_proxy_and_a_safe_pl
                  "/proxy/mesh", builder)
 
         goal = PlanAcquisition.Goal(planner="oblique", predictor="smith")
+        # The origin is among the houses: take off from the open ground the proxy shows.
+        home = safe_takeoff_point(SafetyChecker(mesh_from_msg(meshes[-1])), 8.0, 120.0)
+        assert home is not None
+        goal.home.x, goal.home.y, goal.home.z = (float(v) for v in home)
         sent = plan.send_goal_async(goal)
         executor.spin_until_future_complete(sent, timeout_sec=30.0)
         assert sent.done() and sent.result().accepted

@@ -24,7 +24,6 @@ from ros_helpers import DEN_HAAG, REPO
 from recon_core.flight.mavlink_client import MissionClient, free_udp_port, from_mavsdk_item
 from recon_core.flight.mission import (
     mission_differences,
-    safe_takeoff_point,
     viewpoints_to_waypoints,
     waypoints_to_raw_items,
 )
@@ -34,7 +33,7 @@ from recon_core.geometry.frames import enu_to_geodetic, geodetic_to_enu, optical
 from recon_core.geometry.meshes import load_scene
 from recon_core.graph_launcher import NodeGraph, read_graph_config
 from recon_core.msgconv import fill_viewpoints, viewpoints_from_msg
-from recon_core.planning.constraints import SafetyChecker
+from recon_core.planning.constraints import SafetyChecker, safe_takeoff_point
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 

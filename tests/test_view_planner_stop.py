@@ -44,6 +44,7 @@ def test_sigint_during_a_plan_stops_the_process_within_seconds(isolated_ros, tmp
         goal = PlanAcquisition.Goal(planner="smith2018", predictor="smith", min_altitude=5.0,
                                     max_altitude=80.0, max_images=40,
                                     parameters_yaml="{evaluations_per_view: 100000, max_sweeps: 1000}")
+        goal.home.x, goal.home.y, goal.home.z = 25.0, 25.0, 1.0  # open ground: the origin is by a wall
         feedback = []
         deadline = time.monotonic() + 60.0
         while not feedback and time.monotonic() < deadline:  # the planner may still lack the proxy
@@ -102,6 +103,7 @@ def test_the_learned_predictor_plans_with_the_weights_file_it_is_given(isolated_
         assert action.wait_for_server(timeout_sec=60.0), planner.output()
         goal = PlanAcquisition.Goal(planner="oblique", predictor="learned", min_altitude=5.0,
                                     max_altitude=80.0, flight_altitude=40.0)
+        goal.home.x, goal.home.y, goal.home.z = 25.0, 25.0, 1.0
         answer = None
         deadline = time.monotonic() + 60.0
         while answer is None and time.monotonic() < deadline:

@@ -95,7 +95,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
     from recon_core.flight.exports import export_plan
     from recon_core.geometry.camera import CameraModel, camera_preset
-    from recon_core.planning import PlanningContext, PlanRequest, plan_acquisition
+    from recon_core.planning import PlanningContext, PlanRequest, plan_acquisition, with_takeoff_home
     from recon_core.planning.constraints import FlightConstraints, geofence_from_geojson
     from recon_core.planning.oblique import ObliqueGridConfig
     from recon_core.planning.parameters import parse_assignments, parse_parameters_text
@@ -123,7 +123,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
                                       geofence=geofence, above_ground=args.agl),
         grid=ObliqueGridConfig(args.altitude, args.front_overlap, args.side_overlap, args.pitch,
                                follow_terrain=args.agl),
-        parameters=parameters, home=np.asarray(args.home),
+        parameters=parameters, home=None if args.home is None else np.asarray(args.home),
         tour=TourConfig(time_limit_s=args.tour_time))
     samples = sample_surface(scene.mesh, args.spacing, seed=args.seed)
     preflight = None
@@ -133,9 +133,11 @@ def cmd_plan(args: argparse.Namespace) -> int:
         preflight = load_preflight_dir(args.preflight_dir)
     options = PredictorOptions(weights=str(args.weights or ""), image_weights=str(args.image_weights or ""))
     context = PlanningContext(scene.mesh, samples, preflight=preflight, options=options)
+    request = with_takeoff_home(request, context)
     result = plan_acquisition(context, request)
     scores = result.values
     stats = {"planner": args.planner, "predictor": args.predictor, "parameters": parameters,
+             "home": np.asarray(request.home).tolist(),
              "views": len(result.views), "proposed": result.proposed,
              "dropped_unsafe": result.dropped_unsafe, "climb_views": result.climb_views,
              "path_length_m": result.path_length_m, "flight_time_s": result.flight_time_s,
@@ -447,8 +449,9 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--max-images", type=int, default=0, help="0 = no limit")
     plan.add_argument("--max-flight-time", type=float, default=0.0, help="seconds; 0 = no limit")
     plan.add_argument("--speed", type=float, default=8.0, help="cruise speed (m/s)")
-    plan.add_argument("--home", type=_xyz_arg, default=(0.0, 0.0, 0.0),
-                      help="take-off and landing point x,y,z in map metres")
+    plan.add_argument("--home", type=_xyz_arg, default=None,
+                      help="take-off and landing point x,y,z in map metres, on open ground (default: "
+                           "the open ground nearest the origin with a clear climb; summary.json says where)")
     plan.add_argument("--image-width", type=int, default=800)
     plan.add_argument("--image-height", type=int, default=600)
     plan.add_argument("--hfov", type=float, default=70.0, help="horizontal field of view (deg)")

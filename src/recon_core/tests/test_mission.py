@@ -13,7 +13,6 @@ from recon_core.flight.mission import (
     MissionLimits,
     MissionWaypoint,
     RawMissionItem,
-    flight_path,
     goal_limits,
     mission_differences,
     mission_item_count,
@@ -322,18 +321,19 @@ def test_take_off_climb_and_legs_to_and_from_home_are_checked():
 
 
 def test_safe_takeoff_point_is_the_nearest_open_ground_with_a_clear_climb():
-    from recon_core.flight.mission import CLIMB_MARGIN_M, safe_takeoff_point
+    from recon_core.planning.constraints import CLIMB_MARGIN_M, flight_path, safe_takeoff_point
 
     ground = trimesh.creation.box((200, 200, 1)).apply_translation([0, 0, -0.5])
     over_origin = trimesh.creation.box((30, 30, 25)).apply_translation([0, 0, 12.5])
     safety = SafetyChecker(trimesh.util.concatenate([ground, over_origin]))
     home = safe_takeoff_point(safety, 8.0, 40.0, step_m=1.0)
-    # Open ground 8 m from the block's side: x or y = 15 + 8 = 23, the other 0.
+    # Open ground 8 m and the planners' 0.25 m margin from the block's side: x or y = 15 + 8.25,
+    # 24 on the 1 m grid, the other 0.
     assert home is not None and home[2] == pytest.approx(0.0, abs=1e-6)
-    assert sorted(np.abs(home[:2]).tolist()) == [0.0, 23.0]
+    assert sorted(np.abs(home[:2]).tolist()) == [0.0, 24.0]
     views = ViewSet(np.array([[home[0], home[1], 40.0], [home[0] + 10, home[1], 40.0]]),
                     np.stack([gimbal_to_optical(0.0, -90.0)] * 2), CameraModel.from_hfov(640, 480, 70.0))
-    path = flight_path(views, home, 8.0)
+    path = flight_path(views.positions, home, 8.0)
     assert path[0][2] == pytest.approx(8.0 + CLIMB_MARGIN_M)
     assert len(safety.unsafe_legs(path[:2], FlightConstraints(min_distance_to_proxy=8.0))) == 0
     roofed = SafetyChecker(trimesh.creation.box((500, 500, 25)).apply_translation([0, 0, 12.5]))

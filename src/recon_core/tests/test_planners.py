@@ -1,6 +1,8 @@
 """The optimising planners (smith2018, zhou2020, iterative), the incremental evaluator they
 share, planner parameters, and safe tours, on tiny synthetic scenes."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
@@ -11,7 +13,7 @@ from recon_core.geometry.camera import CameraModel
 from recon_core.geometry.frames import look_at
 from recon_core.geometry.sampling import sample_surface
 from recon_core.planning import PLANNERS, PlanningContext, PlanRequest, Progress, plan_acquisition
-from recon_core.planning.constraints import FlightConstraints, SafetyChecker
+from recon_core.planning.constraints import FlightConstraints, SafetyChecker, safe_takeoff_point
 from recon_core.planning.evaluation import IncrementalEvaluator, Pose
 from recon_core.planning.oblique import ObliqueGridConfig, plan_oblique_grid
 from recon_core.planning.parameters import build_config, parse_assignments, parse_parameters_text
@@ -244,15 +246,82 @@ def test_plain_tour_of_a_grid_below_tower_height_crosses_towers(downtown):
 def test_every_planner_below_tower_height_passes_the_bridge(downtown, planner):
     constraints = FlightConstraints(min_altitude=5.0, max_altitude=45.0, min_distance_to_proxy=5.0,
                                     max_images=0 if planner == "oblique" else 40)
+    home = safe_takeoff_point(downtown.safety, 5.0, 45.0, near=(-70.0, -70.0))  # open ground
     request = PlanRequest(camera=CAMERA, planner=planner, constraints=constraints,
                           grid=ObliqueGridConfig(40.0, 0.5, 0.5),
-                          parameters=FAST.get(planner, {}), home=np.zeros(3),
+                          parameters=FAST.get(planner, {}), home=home,
                           tour=TourConfig(time_limit_s=0.2))
     result = plan_acquisition(downtown, request)
     assert result.climb_views == 0  # no climb fits under 45 m: the order itself is safe
     assert np.all(result.views.positions[:, 2] <= 45.0)
-    problems = validate_mission(result.views, MissionLimits(constraints), SafetyChecker(downtown.mesh))
+    # As the bridge checks it: the take-off climb, the leg to the first view and the return too.
+    problems = validate_mission(result.views, MissionLimits(constraints), SafetyChecker(downtown.mesh),
+                                home=home)
     assert problems == []
+    # And as the bridge sends it: MAVSDK uploads it to the simulated vehicle, item for item.
+    from recon_core.flight.mavlink_client import MissionClient, free_udp_port
+    from recon_core.flight.mission import mission_item_count, viewpoints_to_waypoints, waypoints_to_raw_items
+    from recon_core.flight.vehicle_sim import SimulatedVehicle
+    from recon_core.geometry.frames import enu_to_geodetic
+
+    origin = (52.0787, 4.2889, 3.0)
+    port = free_udp_port()
+    items = waypoints_to_raw_items(viewpoints_to_waypoints(result.views, origin, home_altitude=home[2]))
+    with SimulatedVehicle(port, home=tuple(float(v) for v in enu_to_geodetic(home, origin))) as vehicle, \
+            MissionClient(f"udpin://127.0.0.1:{port}", system_timeout_s=5.0) as client:
+        client.connect()
+        client.upload(items)
+        assert client.progress() == (0, mission_item_count(len(result.views)))
+        assert not vehicle.is_finished
+
+
+def test_an_unset_home_is_the_open_ground_nearest_the_origin_and_its_legs_are_checked(downtown):
+    """The map origin lies under the centre tower: the plan takes off from the nearest open
+    ground instead, and the whole path from there passes the bridge."""
+    assert downtown.safety.inside(np.array([[0.0, 0.0, 10.0]]))[0]
+    constraints = FlightConstraints(min_altitude=5.0, max_altitude=100.0, min_distance_to_proxy=5.0)
+    result = plan_acquisition(downtown, PlanRequest(camera=CAMERA, constraints=constraints,
+                                                    grid=ObliqueGridConfig(60.0, 0.5, 0.5),
+                                                    tour=TourConfig(time_limit_s=0.2)))
+    home = result.path[0]
+    np.testing.assert_allclose(home, safe_takeoff_point(downtown.safety, 5.0, 100.0))
+    assert np.hypot(*home[:2]) > 8.0  # off the tower's roof
+    assert validate_mission(result.views, MissionLimits(constraints), SafetyChecker(downtown.mesh),
+                            home=home) == []
+
+
+def test_a_home_in_a_tower_or_outside_the_geofence_is_refused(downtown):
+    constraints = FlightConstraints(min_altitude=5.0, max_altitude=100.0, min_distance_to_proxy=5.0)
+    with pytest.raises(PlanningError) as caught:
+        plan_acquisition(downtown, PlanRequest(camera=CAMERA, constraints=constraints, home=np.zeros(3)))
+    assert caught.value.code == PlanningErrorCode.INVALID_REQUEST
+    assert "take-off climb" in caught.value.message
+    fenced = dataclasses.replace(constraints, geofence=[(20.0, -60.0), (60.0, -60.0), (60.0, 60.0),
+                                                        (20.0, 60.0)])
+    with pytest.raises(PlanningError) as caught:
+        plan_acquisition(downtown, PlanRequest(camera=CAMERA, constraints=fenced,
+                                               home=np.array([-60.0, 18.0, 1.0])))
+    assert caught.value.code == PlanningErrorCode.INVALID_REQUEST
+    assert "outside the geofence" in caught.value.message
+
+
+def test_a_home_leg_through_a_tower_gets_a_climb_over(downtown):
+    """One view north of the centre tower and home south of it: the legs from above home to
+    the view and back both cross the tower, so each gets a climb over it."""
+    position = np.array([[0.0, 20.0, 30.0]])
+    from recon_core.geometry.camera import ViewSet
+    from recon_core.planning.pipeline import safe_tour
+
+    constraints = FlightConstraints(min_altitude=5.0, max_altitude=100.0, min_distance_to_proxy=5.0)
+    home = np.array([0.0, -18.0, 1.0])
+    assert not downtown.safety.legs_ok(np.array([[0.0, -18.0, 30.0]]), position, constraints)[0]
+    request = PlanRequest(camera=CAMERA, constraints=constraints, home=home)
+    ordered, climbs = safe_tour(ViewSet(position, look_at(position[0], [0.0, 40.0, 20.0])[None], CAMERA),
+                                downtown, request, Progress())
+    assert climbs == 4 and len(ordered) == 5
+    assert np.all(np.delete(ordered.positions, 2, axis=0)[:, 2] >= 51.0 + 5.0)  # all but the view
+    assert validate_mission(ordered, MissionLimits(constraints), SafetyChecker(downtown.mesh),
+                            home=home) == []
 
 
 def test_a_leg_no_order_avoids_gets_a_climb_over(downtown):
@@ -262,14 +331,17 @@ def test_a_leg_no_order_avoids_gets_a_climb_over(downtown):
     views_rot = np.stack([look_at(p, [0.0, 0.0, 30.0]) for p in positions])
     entry = PLANNERS["oblique"]
     constraints = FlightConstraints(min_altitude=5.0, max_altitude=100.0, min_distance_to_proxy=5.0)
-    request = PlanRequest(camera=CAMERA, constraints=constraints, home=np.array([0.0, -70.0, 1.0]))
+    home = np.array([0.0, -20.0, 1.0])  # under the first view: only the way back crosses again
+    request = PlanRequest(camera=CAMERA, constraints=constraints, home=home)
     from recon_core.geometry.camera import ViewSet
     from recon_core.planning.pipeline import safe_tour
     ordered, climbs = safe_tour(ViewSet(positions, views_rot, CAMERA), downtown, request,
                                 Progress())
-    assert entry.name == "oblique" and climbs == 2 and len(ordered) == 4
-    assert np.all(ordered.positions[1:3, 2] >= 51.0 + 5.0)
-    assert validate_mission(ordered, MissionLimits(constraints), SafetyChecker(downtown.mesh)) == []
+    assert entry.name == "oblique" and climbs == 4 and len(ordered) == 6
+    np.testing.assert_allclose(ordered.positions[[0, 3]], positions)
+    assert np.all(ordered.positions[[1, 2, 4, 5], 2] >= 51.0 + 5.0)
+    assert validate_mission(ordered, MissionLimits(constraints), SafetyChecker(downtown.mesh),
+                            home=home) == []
 
 
 def test_positions_above_a_roofs_edges_are_not_inside_and_those_in_a_tower_are(downtown):
@@ -512,8 +584,8 @@ def test_an_adjustment_scored_on_a_sample_applies_only_what_all_points_gain(smal
 
 def test_a_planner_within_the_budget_leaves_room_for_its_climbs(downtown):
     """Three views each side of the centre tower, which no leg under its top can pass: the
-    tour needs a climb over it (two more photos). A planner that plans within max_images = 6
-    gives up two views instead of failing with 8 images."""
+    tour needs a climb over it and another on the way back home (four more photos). A planner
+    that plans within max_images = 8 gives up two views instead of failing with 10 images."""
     from recon_core.geometry.camera import ViewSet
     from recon_core.planning.pipeline import PlannerEntry
 
@@ -523,11 +595,11 @@ def test_a_planner_within_the_budget_leaves_room_for_its_climbs(downtown):
                                            fits_budget=True)
     try:
         request = PlanRequest(camera=CAMERA, planner="fixed_views", constraints=FlightConstraints(
-            min_altitude=5.0, max_altitude=100.0, min_distance_to_proxy=5.0, max_images=6),
-            home=np.array([0.0, -70.0, 1.0]), tour=TourConfig(time_limit_s=0.2))
+            min_altitude=5.0, max_altitude=100.0, min_distance_to_proxy=5.0, max_images=8),
+            home=np.array([0.0, -18.0, 1.0]), tour=TourConfig(time_limit_s=0.2))
         result = plan_acquisition(downtown, request)
     finally:
         del PLANNERS["fixed_views"]
-    assert result.climb_views == 2 and len(result.views) == 6
+    assert result.climb_views == 4 and len(result.views) == 8
     assert validate_mission(result.views, MissionLimits(request.constraints),
-                            SafetyChecker(downtown.mesh)) == []
+                            SafetyChecker(downtown.mesh), home=request.home) == []

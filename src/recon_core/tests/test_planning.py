@@ -303,7 +303,7 @@ def request(**constraints):
                        constraints=FlightConstraints(**constraints),
                        grid=ObliqueGridConfig(flight_altitude=50.0, front_overlap=0.7,
                                               side_overlap=0.6),
-                       home=np.array([60.0, -70.0, 1.0]), tour=TourConfig(time_limit_s=0.2))
+                       home=np.array([50.0, -50.0, 1.0]), tour=TourConfig(time_limit_s=0.2))
 
 
 def test_plan_acquisition_oblique_returns_only_safe_views(scene):

@@ -40,7 +40,12 @@ import numpy as np
 
 from recon_core.geometry.camera import ViewSet
 from recon_core.geometry.frames import enu_to_geodetic, optical_to_gimbal
-from recon_core.planning.constraints import FlightConstraints, SafetyChecker, polygon_from_flat
+from recon_core.planning.constraints import (
+    FlightConstraints,
+    SafetyChecker,
+    flight_path,
+    polygon_from_flat,
+)
 
 MAV_CMD_NAV_WAYPOINT = 16
 MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
@@ -237,54 +242,6 @@ def goal_limits(limits: MissionLimits, geofence_flat, above_ground: bool) -> Mis
     return dataclasses.replace(limits, constraints=constraints)
 
 
-CLIMB_MARGIN_M = 0.5
-"""The take-off climb is checked from this far above the clearance over home."""
-
-
-def flight_path(views: ViewSet, home: np.ndarray, min_distance_m: float,
-                start: np.ndarray | None = None) -> np.ndarray:
-    """The path the vehicle flies, as checkable points: the take-off climb from
-    ``min_distance_m`` above ``home`` (lower, the ground itself is within the clearance) to the
-    first viewpoint's altitude, or, for a continuation in the air, the vehicle's position
-    ``start``; the viewpoints; and the return at the last one's altitude to above home (the
-    vertical descent to land follows)."""
-    home = np.asarray(home, float)
-    first, last = views.positions[0], views.positions[-1]
-    if start is not None:
-        begin = np.asarray(start, float).reshape(1, 3)
-    else:
-        begin = [[home[0], home[1], min(home[2] + min_distance_m + CLIMB_MARGIN_M, first[2])],
-                 [home[0], home[1], first[2]]]
-    return np.vstack([begin, views.positions, [home[0], home[1], last[2]]])
-
-
-def safe_takeoff_point(safety: SafetyChecker, min_distance_m: float, top_z: float,
-                       near: tuple[float, float] = (0.0, 0.0), radius_m: float = 200.0,
-                       step_m: float = 5.0) -> np.ndarray | None:
-    """The open-ground point nearest ``near`` (map x, y) from which the vertical climb to
-    ``top_z`` keeps ``min_distance_m`` from the proxy (what :func:`flight_path` checks), on a
-    ``step_m`` grid within ``radius_m``; None if there is none. Ground is the proxy's first
-    surface below, facing up and within 2 m of its lowest point (a roof is no take-off site)."""
-    offsets = np.arange(-radius_m, radius_m + step_m / 2, step_m)
-    grid = np.array([(near[0] + dx, near[1] + dy) for dx in offsets for dy in offsets
-                     if math.hypot(dx, dy) <= radius_m])
-    grid = grid[np.argsort(np.hypot(grid[:, 0] - near[0], grid[:, 1] - near[1]), kind="stable")]
-    lowest = float(safety.mesh.bounds[0, 2])
-    above = np.column_stack([grid, np.full(len(grid), top_z + 1.0)])
-    face, distance = safety.caster.first_hit(above, np.tile([0.0, 0.0, -1.0], (len(grid), 1)))
-    for k in range(len(grid)):
-        ground = top_z + 1.0 - float(distance[k]) if face[k] >= 0 else lowest
-        if face[k] >= 0 and (safety.mesh.face_normals[face[k]][2] < 0.7 or ground > lowest + 2.0):
-            continue
-        start = ground + min_distance_m + CLIMB_MARGIN_M
-        if start >= top_z:
-            continue
-        column = np.array([[grid[k, 0], grid[k, 1], start], [grid[k, 0], grid[k, 1], top_z]])
-        if len(safety.unsafe_legs(column, FlightConstraints(min_distance_to_proxy=min_distance_m))) == 0:
-            return np.array([grid[k, 0], grid[k, 1], ground])
-    return None
-
-
 def validate_mission(views: ViewSet, limits: MissionLimits, safety: SafetyChecker | None,
                      home: np.ndarray | None = None, firmware: str = "px4",
                      start: np.ndarray | None = None) -> list[str]:
@@ -304,7 +261,7 @@ def validate_mission(views: ViewSet, limits: MissionLimits, safety: SafetyChecke
     if start is not None and (home is None or not np.all(np.isfinite(start))):
         return problems + ["a continuation needs home and a finite start position"]
     path = views.positions if home is None else \
-        flight_path(views, home, limits.constraints.min_distance_to_proxy, start)
+        flight_path(views.positions, home, limits.constraints.min_distance_to_proxy, start)
     begin = ["take-off", "above home"] if start is None else ["vehicle position"]
     names = [str(i) for i in range(len(views))] if home is None else \
         begin + [str(i) for i in range(len(views))] + ["return above home"]
@@ -327,7 +284,8 @@ def validate_mission(views: ViewSet, limits: MissionLimits, safety: SafetyChecke
         legs = safety.unsafe_legs(path, limits.constraints)
         for index in legs[:10]:
             problems.append(f"leg {names[index]} -> {names[index + 1]} passes within "
-                            f"{limits.constraints.min_distance_to_proxy} m of the proxy or through it")
+                            f"{limits.constraints.min_distance_to_proxy} m of the proxy or through it"
+                            + (", or leaves the geofence" if limits.constraints.geofence else ""))
         if len(legs) > 10:
             problems.append(f"... and {len(legs) - 10} more unsafe legs")
     return problems

@@ -2,7 +2,7 @@
 
 Each sortie takes off from home, climbs straight up to its first viewpoint's altitude, flies
 its stretch of the tour in order, returns at its last viewpoint's altitude and lands: the path
-:func:`recon_core.flight.mission.flight_path` checks. Sorties are cut greedily along the tour
+:func:`recon_core.planning.constraints.flight_path` checks. Sorties are cut greedily along the tour
 so that each one's estimated time stays within the battery's flight time less the reserve; the
 next sortie starts at the first viewpoint the previous one did not photograph.
 """

@@ -22,6 +22,7 @@ from recon_core.planning.pipeline import (
                                           Progress,
                                           plan_acquisition,
                                           register_planner,
+                                          with_takeoff_home,
 )
 
 # Importing the planner modules registers them.
@@ -31,4 +32,4 @@ from recon_core.planning import zhou_planner  # noqa: E402,F401  isort: skip
 from recon_core.planning import iterative_planner  # noqa: E402,F401  isort: skip
 
 __all__ = ["PLANNERS", "PlanningContext", "PlanRequest", "PlanResult", "Progress",
-           "plan_acquisition", "register_planner"]
+           "plan_acquisition", "register_planner", "with_takeoff_home"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -174,6 +175,32 @@ EDGE_SHIFT_M = np.array([1.3e-4, 0.7e-4, 0.0])
 coordinate, far below any clearance that matters."""
 
 
+CLIMB_MARGIN_M = 0.5
+"""The take-off climb is checked from this far above the clearance over home."""
+PLANNING_MARGIN_M = 0.25
+"""Extra clearance (m) the planners' fast checks keep (SafetyChecker.viewpoints_ok and
+legs_ok), so that what they accept is not refused by the bridge's exact check over rounding."""
+
+
+def flight_path(positions: np.ndarray, home: np.ndarray, min_distance_m: float,
+                start: np.ndarray | None = None) -> np.ndarray:
+    """The path the vehicle flies through the viewpoints at ``positions``, as checkable
+    points: the take-off climb from ``min_distance_m`` above ``home`` (lower, the ground
+    itself is within the clearance) to the first viewpoint's altitude, or, for a continuation
+    in the air, the vehicle's position ``start``; the viewpoints; and the return at the last
+    one's altitude to above home (the vertical descent to land follows). The planners' tours
+    (planning.pipeline.safe_tour) and the mission bridge check the same path."""
+    home = np.asarray(home, float)
+    positions = np.asarray(positions, float).reshape(-1, 3)
+    first, last = positions[0], positions[-1]
+    if start is not None:
+        begin = np.asarray(start, float).reshape(1, 3)
+    else:
+        begin = [[home[0], home[1], min(home[2] + min_distance_m + CLIMB_MARGIN_M, first[2])],
+                 [home[0], home[1], first[2]]]
+    return np.vstack([begin, positions, [home[0], home[1], last[2]]])
+
+
 class SafetyChecker:
     """Clearance, inside-the-proxy, altitude-band and geofence tests against one proxy."""
 
@@ -197,7 +224,7 @@ class SafetyChecker:
         return self.terrain.height_above(positions) if constraints.above_ground else positions[:, 2]
 
     def viewpoints_ok(self, positions: np.ndarray, constraints: FlightConstraints,
-                      margin: float = 0.25) -> np.ndarray:
+                      margin: float = PLANNING_MARGIN_M) -> np.ndarray:
         """The verdict of :meth:`check` (``ok``) for candidate poses, ~50x faster; ``margin``
         metres of extra clearance keep a pose accepted here from being refused by the exact
         check over rounding."""
@@ -216,10 +243,11 @@ class SafetyChecker:
         return ok
 
     def legs_ok(self, starts: np.ndarray, ends: np.ndarray, constraints: FlightConstraints,
-                step_m: float = 2.0, margin: float = 0.25) -> np.ndarray:
+                step_m: float = 2.0, margin: float = PLANNING_MARGIN_M) -> np.ndarray:
         """Per leg start -> end, True when every point along it passes :meth:`viewpoints_ok`
-        apart from the altitude band and geofence (a leg between two safe views cannot leave
-        either); the fast counterpart of :meth:`unsafe_legs` for many candidate legs."""
+        apart from the altitude band (a straight leg between two heights in the band stays in
+        it); a leg between two views inside a non-convex geofence can leave it, so the fence
+        is tested along the leg. The fast counterpart of :meth:`unsafe_legs` for many legs."""
         starts = np.asarray(starts, dtype=float).reshape(-1, 3)
         ends = np.asarray(ends, dtype=float).reshape(-1, 3)
         if len(starts) == 0:
@@ -231,6 +259,7 @@ class SafetyChecker:
         if self._index is None:
             self._index = ProximityIndex(self.mesh)
         bad = self._index.closer_than(points, constraints.min_distance_to_proxy + margin)
+        bad |= self._outside_fence(points, constraints)
         bad[~bad] = self.inside(points[~bad])
         ok = np.ones(len(starts), dtype=bool)
         ok[np.unique(leg[bad])] = False
@@ -270,9 +299,9 @@ class SafetyChecker:
 
     def unsafe_legs(self, positions: np.ndarray, constraints: FlightConstraints,
                     step_m: float = 2.0) -> np.ndarray:
-        """Indices i of the legs positions[i] -> positions[i + 1] that pass inside the proxy or
-        closer to it than the minimum distance: safe viewpoints can still be joined by a line
-        through a building."""
+        """Indices i of the legs positions[i] -> positions[i + 1] that pass inside the proxy,
+        closer to it than the minimum distance, or outside the geofence: safe viewpoints can
+        still be joined by a line through a building or across a non-convex fence's edge."""
         positions = np.asarray(positions, dtype=float).reshape(-1, 3)
         if len(positions) < 2:
             return np.zeros(0, dtype=np.int64)
@@ -281,8 +310,15 @@ class SafetyChecker:
         leg = np.repeat(np.arange(len(starts)), samples + 1)
         fraction = np.concatenate([np.linspace(0.0, 1.0, n + 1) for n in samples])[:, None]
         points = starts[leg] + fraction * (ends[leg] - starts[leg])
-        bad = (self.clearance(points) < constraints.min_distance_to_proxy) | self.inside(points)
+        bad = (self.clearance(points) < constraints.min_distance_to_proxy) | self.inside(points) \
+            | self._outside_fence(points, constraints)
         return np.unique(leg[bad])
+
+    @staticmethod
+    def _outside_fence(points: np.ndarray, constraints: FlightConstraints) -> np.ndarray:
+        if not constraints.geofence:
+            return np.zeros(len(points), dtype=bool)
+        return ~contains_xy(Polygon(constraints.geofence), points[:, 0], points[:, 1])
 
     def check(self, positions: np.ndarray, constraints: FlightConstraints) -> SafetyReport:
         positions = np.asarray(positions, dtype=float).reshape(-1, 3)
@@ -295,3 +331,38 @@ class SafetyChecker:
             in_fence = np.ones(len(positions), dtype=bool)
         return SafetyReport(band, self.clearance(positions), self.inside(positions), in_fence,
                             constraints)
+
+
+def safe_takeoff_point(safety: SafetyChecker, min_distance_m: float, top_z: float,
+                       near: tuple[float, float] = (0.0, 0.0), radius_m: float = 200.0,
+                       step_m: float = 5.0, geofence: list[tuple[float, float]] | None = None
+                       ) -> np.ndarray | None:
+    """The open-ground point nearest ``near`` (map x, y) from which the vertical climb to
+    ``top_z`` keeps ``min_distance_m`` from the proxy (what :func:`flight_path` checks), on a
+    ``step_m`` grid within ``radius_m`` (and inside ``geofence``, if given); None if there is
+    none. Ground is the proxy's first surface below, facing up and within 2 m of its lowest
+    point (a roof is no take-off site)."""
+    offsets = np.arange(-radius_m, radius_m + step_m / 2, step_m)
+    grid = np.array([(near[0] + dx, near[1] + dy) for dx in offsets for dy in offsets
+                     if math.hypot(dx, dy) <= radius_m])
+    if geofence:
+        grid = grid[contains_xy(Polygon(geofence), grid[:, 0], grid[:, 1])]
+        if len(grid) == 0:
+            return None
+    grid = grid[np.argsort(np.hypot(grid[:, 0] - near[0], grid[:, 1] - near[1]), kind="stable")]
+    lowest = float(safety.mesh.bounds[0, 2])
+    above = np.column_stack([grid, np.full(len(grid), top_z + 1.0)])
+    face, distance = safety.caster.first_hit(above, np.tile([0.0, 0.0, -1.0], (len(grid), 1)))
+    for k in range(len(grid)):
+        ground = top_z + 1.0 - float(distance[k]) if face[k] >= 0 else lowest
+        if face[k] >= 0 and (safety.mesh.face_normals[face[k]][2] < 0.7 or ground > lowest + 2.0):
+            continue
+        start = ground + min_distance_m + CLIMB_MARGIN_M
+        if start >= top_z:
+            continue
+        column = np.array([[grid[k, 0], grid[k, 1], start], [grid[k, 0], grid[k, 1], top_z]])
+        # With the planners' margin, so that a plan from here passes their own leg check too.
+        clearance = FlightConstraints(min_distance_to_proxy=min_distance_m + PLANNING_MARGIN_M)
+        if len(safety.unsafe_legs(column, clearance)) == 0:
+            return np.array([grid[k, 0], grid[k, 1], ground])
+    return None

@@ -2,19 +2,29 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
+from shapely import contains_xy
+from shapely.geometry import Polygon
 
 from recon_core.errors import PlanningError, PlanningErrorCode, PredictionError
 from recon_core.geometry.camera import CameraModel, ViewSet
 from recon_core.geometry.frames import gimbal_to_optical
 from recon_core.geometry.sampling import SamplePoints
 from recon_core.geometry.visibility import RayCaster, VisibilityConfig
-from recon_core.planning.constraints import FlightConstraints, SafetyChecker, SafetyReport
+from recon_core.planning.constraints import (
+    CLIMB_MARGIN_M,
+    FlightConstraints,
+    SafetyChecker,
+    SafetyReport,
+    flight_path,
+    safe_takeoff_point,
+)
 from recon_core.planning.evaluation import IncrementalEvaluator, Pose
 from recon_core.planning.oblique import ObliqueGridConfig
 from recon_core.planning.optimise import eliminate_redundant, target_for
@@ -44,8 +54,10 @@ class PlanRequest:
     parameters: dict[str, object] = field(default_factory=dict)
     """The planner's parameters by name (its registered dataclass documents them); the rest
     keep their defaults."""
-    home: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    """Start and end of the tour in map metres."""
+    home: np.ndarray | None = None
+    """Take-off and landing point of the tour in map metres, on the ground; its take-off
+    climb must be clear of the proxy. None: the open ground nearest the map origin
+    (:func:`with_takeoff_home`)."""
     tour: TourConfig = field(default_factory=TourConfig)
     photo_time_s: float = 2.0
     """Time spent at each viewpoint (stop, settle the gimbal, expose), for time estimates."""
@@ -286,6 +298,29 @@ def _validate(request: PlanRequest, context: PlanningContext) -> None:
                                 f"{constraints.max_images} images")
 
 
+def _validate_home(request: PlanRequest, context: PlanningContext) -> None:
+    """A finite home inside the geofence whose take-off climb (its first metres, or up to
+    min_altitude) is clear: checked before any planning work."""
+    constraints = request.constraints
+    home = np.asarray(request.home, dtype=float).reshape(-1)
+    if home.shape != (3,) or not np.all(np.isfinite(home)):
+        raise PlanningError(PlanningErrorCode.INVALID_REQUEST, "home must be a finite (x, y, z) position")
+    if constraints.geofence and not contains_xy(Polygon(constraints.geofence), home[0], home[1]):
+        raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
+                            f"home {np.round(home, 1).tolist()} lies outside the geofence")
+    if not request.replanning:
+        bottom = home + [0.0, 0.0, constraints.min_distance_to_proxy + CLIMB_MARGIN_M]
+        top = bottom + [0.0, 0.0, max(constraints.min_altitude - bottom[2], 1.0)]
+        if not context.safety.legs_ok(bottom, top, dataclasses.replace(constraints, geofence=[]))[0]:
+            raise PlanningError(PlanningErrorCode.INVALID_REQUEST, _blocked_takeoff(home, constraints))
+
+
+def _blocked_takeoff(home: np.ndarray, constraints: FlightConstraints) -> str:
+    return (f"the take-off climb from home {np.round(home, 1).tolist()} passes within "
+            f"{constraints.min_distance_to_proxy} m of the proxy or through it: give a home on "
+            "open ground (planning.constraints.safe_takeoff_point finds one)")
+
+
 def climb_over(start: np.ndarray, end: np.ndarray, context: PlanningContext,
                constraints: FlightConstraints) -> np.ndarray | None:
     """Two positions above ``start`` and ``end`` at the proxy's top plus the clearance, so
@@ -336,9 +371,12 @@ def reachable_tour(views: ViewSet, context: PlanningContext, request: PlanReques
 
 def safe_tour(views: ViewSet, context: PlanningContext, request: PlanRequest,
               progress: Progress) -> tuple[ViewSet, int]:
-    """The views in a tour whose every leg between consecutive views keeps the clearance:
-    the solver routes around buildings, and a leg no order avoids gets two nadir views
-    above its ends (a climb over the buildings). Returns the views and the climbs added."""
+    """The views in a tour whose every leg keeps the clearance, as the mission bridge checks
+    it (planning.constraints.flight_path): the solver routes around buildings, and a leg no
+    order avoids gets two nadir views above its ends (a climb over the buildings). The legs
+    from above home to the first view and from the last back above home count too, and the
+    take-off climb at home must be clear (PlanningError otherwise). Returns the views and
+    the climbs added."""
     constraints = request.constraints
     home = np.asarray(request.home, dtype=float).reshape(3)
 
@@ -348,22 +386,26 @@ def safe_tour(views: ViewSet, context: PlanningContext, request: PlanRequest,
 
     start = None if request.start is None else np.asarray(request.start, dtype=float).reshape(1, 3)
     order = order_viewpoints(views.positions, home if start is None else start[0], request.tour,
-                             should_stop=progress.is_canceled, legs_ok=legs_ok, end=home)
+                             should_stop=progress.is_canceled, legs_ok=legs_ok, end=home,
+                             takeoff=start is None)
     progress.check_canceled()
     views = views.subset(order)
     positions = views.positions
-    # In the air, the leg from the vehicle to the first view is checked too (chain[0]).
-    chain = positions if start is None else np.vstack([start, positions])
-    offset = len(chain) - len(positions)
+    # The path flown: from above home at the first view's height (in the air: from the
+    # vehicle), the views, back to above home at the last one's height.
+    begin = [home[0], home[1], positions[0, 2]] if start is None else start[0]
+    chain = np.vstack([begin, positions, [home[0], home[1], positions[-1, 2]]])
+    offset = 1
     bad = np.nonzero(~legs_ok(chain[:-1], chain[1:]))[0]
     if len(bad) == 0:
-        return views, 0
+        return _clear_takeoff(views, home, request, context), 0
     nadir = gimbal_to_optical(0.0, -90.0)
     new_positions, new_rotations, begin = [], [], 0
     for leg in bad:
         above = climb_over(chain[leg], chain[leg + 1], context, constraints)
         if above is None:
-            ends = np.array([end - offset for end in (leg, leg + 1) if end >= offset])
+            ends = np.array([end - offset for end in (leg, leg + 1)
+                             if offset <= end < offset + len(positions)])
             others = [np.delete(positions, end, axis=0) for end in ends]
             reachable = [int(legs_ok(np.repeat(positions[end:end + 1], len(rest), axis=0), rest).sum())
                          for end, rest in zip(ends, others)]
@@ -378,8 +420,21 @@ def safe_tour(views: ViewSet, context: PlanningContext, request: PlanRequest,
         begin = cut
     new_positions.append(positions[begin:])
     new_rotations.append(views.rotations[begin:])
-    return ViewSet(np.vstack(new_positions), np.concatenate(new_rotations), views.camera), \
-        2 * len(bad)
+    views = ViewSet(np.vstack(new_positions), np.concatenate(new_rotations), views.camera)
+    return _clear_takeoff(views, home, request, context), 2 * len(bad)
+
+
+def _clear_takeoff(views: ViewSet, home: np.ndarray, request: PlanRequest,
+                   context: PlanningContext) -> ViewSet:
+    """``views``, once the take-off climb at home to the first view's height is found clear
+    (a re-plan in the air has none)."""
+    if request.start is None:
+        climb = flight_path(views.positions, home, request.constraints.min_distance_to_proxy)[:2]
+        if not context.safety.legs_ok(climb[:1], climb[1:],
+                                      dataclasses.replace(request.constraints, geofence=[]))[0]:
+            raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
+                                _blocked_takeoff(home, request.constraints))
+    return views
 
 
 def _flight_time(views: ViewSet, request: PlanRequest) -> tuple[np.ndarray, float, float]:
@@ -402,12 +457,35 @@ def _trim(views: ViewSet, keep: int, context: PlanningContext, request: PlanRequ
     return evaluator.view_set([slot for slot in evaluator.slots if slot >= flown])
 
 
+def with_takeoff_home(request: PlanRequest, context: PlanningContext) -> PlanRequest:
+    """``request`` with a home: its own, or the open ground nearest the map origin (inside
+    the geofence: nearest the fence's own central point when the origin lies outside it) from
+    which the climb to ``max_altitude`` is clear (planning.constraints.safe_takeoff_point)."""
+    if request.home is not None:
+        return request
+    constraints = request.constraints
+    near = (0.0, 0.0)
+    if constraints.geofence and not contains_xy(Polygon(constraints.geofence), 0.0, 0.0):
+        centre = Polygon(constraints.geofence).representative_point()
+        near = (centre.x, centre.y)
+    home = safe_takeoff_point(context.safety, constraints.min_distance_to_proxy,
+                              constraints.max_altitude, near=near, geofence=constraints.geofence)
+    if home is None:
+        raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
+                            f"no open ground with a clear climb within 200 m of {list(near)}"
+                            + (" inside the geofence" if constraints.geofence else "")
+                            + ": give the take-off point (home)")
+    return dataclasses.replace(request, home=home)
+
+
 def plan_acquisition(context: PlanningContext, request: PlanRequest,
                      progress: Progress | None = None) -> PlanResult:
     """Run the requested planner and make its proposal flyable."""
     started = time.perf_counter()
     progress = progress or Progress()
     _validate(request, context)
+    request = with_takeoff_home(request, context)
+    _validate_home(request, context)
     constraints = request.constraints
     entry = PLANNERS[request.planner]
     try:

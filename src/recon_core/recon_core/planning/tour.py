@@ -46,7 +46,8 @@ LegCheck = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 def order_viewpoints(positions: np.ndarray, home: np.ndarray, config: TourConfig | None = None,
                      should_stop: Callable[[], bool] | None = None,
-                     legs_ok: LegCheck | None = None, end: np.ndarray | None = None) -> np.ndarray:
+                     legs_ok: LegCheck | None = None, end: np.ndarray | None = None,
+                     takeoff: bool = True) -> np.ndarray:
     """Visiting order (indices into ``positions``) of a tour home -> all views -> home, or,
     with ``end``, home -> all views -> end (a re-plan in the air starts where the vehicle is).
 
@@ -60,7 +61,10 @@ def order_viewpoints(positions: np.ndarray, home: np.ndarray, config: TourConfig
     checked first; unchecked and unsafe legs cost ``unsafe_leg_penalty_m`` more; the unchecked
     legs a solution uses are checked and it is solved again (up to ``safe_leg_rounds`` times),
     so the tour routes around buildings where an order allows it.
-    Legs to and from home are not checked (take-off and landing are flown by the autopilot).
+    The legs from home and back are checked as they are flown (planning.constraints.flight_path):
+    level at the station's height from above home (``takeoff``: home is on the ground and the
+    vehicle climbs there first; else home is the vehicle's position in the air) and back to
+    above ``end`` (or home); the vertical climb and descent themselves are the caller's to check.
     """
     config = config or TourConfig()
     positions = np.asarray(positions, dtype=float).reshape(-1, 3)
@@ -73,7 +77,8 @@ def order_viewpoints(positions: np.ndarray, home: np.ndarray, config: TourConfig
     nodes = np.vstack([np.asarray(home, dtype=float).reshape(1, 3), station_pos[by_input]])
     station_order = np.arange(len(nodes) - 1)
     if len(nodes) > 2:
-        leg_state = None if legs_ok is None else _neighbour_legs(nodes, config, legs_ok)
+        back = nodes[0] if end is None else np.asarray(end, dtype=float).reshape(3)
+        leg_state = None if legs_ok is None else _neighbour_legs(nodes, config, legs_ok, takeoff, back)
         for _ in range(1 + (config.safe_leg_rounds if legs_ok is not None else 0)):
             penalised = None if leg_state is None else leg_state != SAFE
             station_order = _solve(nodes, config, should_stop, penalised, station_order, end)
@@ -99,11 +104,18 @@ UNKNOWN, SAFE, UNSAFE = 0, 1, 2
 """What is known of the leg between two tour nodes."""
 
 
-def _neighbour_legs(nodes: np.ndarray, config: TourConfig, legs_ok: LegCheck) -> np.ndarray:
-    """(nodes, nodes) leg states with the legs to each station's nearest stations checked at
-    once (the legs a short tour mostly uses); legs from and to home count as safe."""
+def _neighbour_legs(nodes: np.ndarray, config: TourConfig, legs_ok: LegCheck, takeoff: bool,
+                    back: np.ndarray) -> np.ndarray:
+    """(nodes, nodes) leg states (row: from, column: to) with the legs to each station's
+    nearest stations checked at once (the legs a short tour mostly uses), and every leg from
+    home (row 0) and back (column 0) as flown: level at the station's height."""
     state = np.zeros((len(nodes), len(nodes)), dtype=np.int8)
-    state[0, :] = state[:, 0] = SAFE
+    stations = nodes[1:]
+    starts = np.column_stack([np.broadcast_to(nodes[0, :2], (len(stations), 2)), stations[:, 2]]) \
+        if takeoff else np.broadcast_to(nodes[0], stations.shape)
+    state[0, 1:] = np.where(legs_ok(starts, stations), SAFE, UNSAFE)
+    returns = np.column_stack([np.broadcast_to(back[:2], (len(stations), 2)), stations[:, 2]])
+    state[1:, 0] = np.where(legs_ok(stations, returns), SAFE, UNSAFE)
     np.fill_diagonal(state, SAFE)
     k = min(config.safe_leg_neighbours, len(nodes) - 2)
     if k < 1:
@@ -134,11 +146,11 @@ def _solve(nodes: np.ndarray, config: TourConfig, should_stop: Callable[[], bool
             return initial_order
         block = np.rint(1000.0 * cdist(scaled[start:start + COST_ROWS_PER_STEP], scaled))
         block = block.astype(np.int64)
-        if penalised is not None:
-            block += penalty * penalised[start:start + COST_ROWS_PER_STEP]
         if end is not None:
             block[:, 0] = np.rint(1000.0 * cdist(scaled[start:start + COST_ROWS_PER_STEP],
                                                  (np.asarray(end, dtype=float) * scale).reshape(1, 3))[:, 0])
+        if penalised is not None:
+            block += penalty * penalised[start:start + COST_ROWS_PER_STEP]
         cost.extend(block.tolist())
     manager = pywrapcp.RoutingIndexManager(len(nodes), 1, 0)
     routing = pywrapcp.RoutingModel(manager)

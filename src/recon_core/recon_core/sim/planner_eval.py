@@ -28,14 +28,13 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from recon_core.flight.mission import flight_path
 from recon_core.geometry.camera import ViewSet
 from recon_core.geometry.sampling import sample_surface
 from recon_core.geometry.views_io import load_views, save_views
 from recon_core.metrics import quality_from_distances
 from recon_core.photogrammetry.reconstruct import inside_extent
 from recon_core.planning import PLANNERS, PlanningContext, PlanRequest, plan_acquisition
-from recon_core.planning.constraints import FlightConstraints, SafetyChecker
+from recon_core.planning.constraints import FlightConstraints, SafetyChecker, flight_path
 from recon_core.planning.oblique import ObliqueGridConfig
 from recon_core.planning.parameters import build_config
 from recon_core.prediction.predictors import PREDICTORS
@@ -148,9 +147,9 @@ def scene_spec(scene: str, size_m: float = 100.0, crop_size: float | None = None
 def _unsafe(checker: SafetyChecker, views: ViewSet, home: np.ndarray,
             constraints: FlightConstraints) -> tuple[np.ndarray, int]:
     """Which views the true scene makes unsafe, and how many legs of the path the bridge
-    would fly (`flight.mission.flight_path`: the climb from the clearance above home, the
+    would fly (`planning.constraints.flight_path`: the climb from the clearance above home, the
     tour, the return), so that the take-off from the ground is not counted as a leg into it."""
-    path = flight_path(views, home, constraints.min_distance_to_proxy)
+    path = flight_path(views.positions, home, constraints.min_distance_to_proxy)
     view_ok = checker.viewpoints_ok(views.positions, constraints, margin=0.0)
     legs_ok = checker.legs_ok(path[:-1], path[1:], constraints, margin=0.0)
     return ~view_ok, int((~legs_ok).sum())
@@ -183,6 +182,8 @@ def plan_request(config: PlannerEvalConfig, planner: str, predictor: str) -> Pla
 
 
 def _plan(config: PlannerEvalConfig, proxy: trimesh.Trimesh, planner: str, predictor: str):
+    """The plan, from the take-off site the planner picks on the proxy (``PlanRequest.home``
+    unset: the open ground nearest the map origin)."""
     request = plan_request(config, planner, predictor)
     samples = sample_surface(proxy, config.sample_spacing, seed=config.sim.seed)
     return plan_acquisition(PlanningContext(proxy, samples), request), request.constraints
@@ -212,7 +213,7 @@ def run_one(out: Path, config: PlannerEvalConfig, scene, proxy: trimesh.Trimesh,
         plan_stats = {"planned_images": len(plan.views), "unsafe_views": int(unsafe_views.sum()),
                       "unsafe_legs": unsafe_legs, "flight_time_s": plan.flight_time_s,
                       "path_length_m": plan.path_length_m, "planning_time_s": planning_time,
-                      "points_scored": plan.points_scored,
+                      "points_scored": plan.points_scored, "home": plan.path[0].tolist(),
                       "predicted_mean": plan.mean_reconstructability}
         (directory / "plan.json").write_text(json.dumps(plan_stats, indent=1))
         save_views(directory / "recorded.json", recorded_poses(flown, scene.name, name, config.sim),
