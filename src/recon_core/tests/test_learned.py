@@ -1,5 +1,7 @@
 """The learned predictor's network, view cap, weights file and serving path."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -149,6 +151,49 @@ def test_the_shipped_model_loads_and_rewards_more_and_better_spread_views():
         result = engine.predict("learned", None, None, views)
         values[name] = float(np.median(result.values[result.visible_views > 0]))
     assert values["sixteen around"] > values["one grazing view"] + 0.2, values
+
+
+REAL_SAMPLE = Path(__file__).parent / "data" / "sample_downtown_0_inter_oblique70.npz"
+"""3,000 random seen points of a real sample file of the default dataset (downtown_0, Inter
+proxy, the 230-view oblique flight; 24 views per point on average, up to 55): its points,
+normals, views and visibility, as `recon sim generate` wrote them."""
+
+
+def test_the_shipped_model_in_bf16_ranks_like_fp32_on_a_real_sample_file():
+    """The issue's parity goal for bf16 inference, on the committed weights: Spearman >= 0.995
+    between the fp32 and bf16 predictions of each output."""
+    from recon_core.learning.tables import read_sample_file
+    from recon_core.metrics import spearman
+    from recon_core.prediction.models import SHIPPED_WEIGHTS
+
+    sample = read_sample_file(REAL_SAMPLE.parent, {"file": REAL_SAMPLE.name})
+    assert len(sample.points) == 3000 and sample.visibility.counts().min() >= 1
+    outputs = {}
+    for precision in ("fp32", "bf16"):
+        net = learned.cast_for_precision(learned.load_weights(SHIPPED_WEIGHTS).net, precision)
+        outputs[precision] = learned.predict_points(net, sample.points, sample.normals, sample.views,
+                                                    sample.visibility, 512, "cpu")
+    for column in range(len(learned.TARGETS)):
+        assert np.std(outputs["fp32"][:, column]) > 0  # the points are told apart
+        assert spearman(outputs["fp32"][:, column], outputs["bf16"][:, column]) >= 0.995
+    assert not np.array_equal(outputs["fp32"], outputs["bf16"])  # bf16 really ran
+
+
+def test_the_shipped_image_model_loads_and_holds_the_shipped_spatial_network():
+    """A fresh clone can serve learned_images: its committed weights load, its feature network
+    maps an image to 32 channels at a quarter of the size, and its spatial network is the
+    shipped learned.pt (the two predictors agree where no pre-flight image helps)."""
+    from recon_core.prediction.image_branch import IMAGE_FEATURE_CHANNELS, load_image_weights
+    from recon_core.prediction.models import SHIPPED_IMAGE_WEIGHTS, SHIPPED_WEIGHTS
+
+    model = load_image_weights(SHIPPED_IMAGE_WEIGHTS)
+    with torch.no_grad():
+        maps = model.features(torch.rand(1, 3, 240, 320, generator=torch.Generator().manual_seed(0)))
+    assert maps.shape == (1, IMAGE_FEATURE_CHANNELS, 60, 80) and torch.isfinite(maps).all()
+    shipped = learned.load_weights(SHIPPED_WEIGHTS).net.state_dict()
+    held = model.spatial.net.state_dict()
+    assert shipped.keys() == held.keys()
+    assert all(torch.equal(shipped[name], held[name]) for name in shipped)
 
 
 def test_a_named_training_preset_makes_the_shipped_models_settings():
