@@ -449,3 +449,25 @@ def test_a_continuation_checks_the_leg_from_the_vehicle():
     assert any("vehicle position -> 0" in problem for problem in problems), problems
     assert validate_mission(views, LIMITS, safety, home=home,
                             start=np.array([np.nan, 0.0, 40.0])) != []
+
+
+def test_a_leg_across_the_gap_of_a_u_shaped_fence_is_unsafe_for_planner_and_bridge():
+    """Two views inside the two arms of a U-shaped fence: the straight leg between them leaves
+    the fence over the gap, which a check of the views alone cannot see."""
+    fence = [(-50.0, -50.0), (50.0, -50.0), (50.0, 50.0), (20.0, 50.0), (20.0, -20.0),
+             (-20.0, -20.0), (-20.0, 50.0), (-50.0, 50.0)]
+    ground = trimesh.creation.box((200, 200, 1)).apply_translation([0, 0, -0.5])
+    safety = SafetyChecker(ground)
+    constraints = FlightConstraints(min_altitude=20.0, max_altitude=120.0, min_distance_to_proxy=8.0,
+                                    geofence=fence)
+    views = ViewSet(np.array([[-35.0, 30.0, 40.0], [35.0, 30.0, 40.0]]),
+                    np.stack([gimbal_to_optical(0.0, -90.0)] * 2), CameraModel.from_hfov(640, 480, 70.0))
+    assert safety.check(views.positions, constraints).ok.all()  # each view is inside
+    assert not safety.legs_ok(views.positions[:1], views.positions[1:], constraints)[0]
+    assert safety.unsafe_legs(views.positions, constraints).tolist() == [0]
+    problems = validate_mission(views, MissionLimits(constraints), safety)
+    assert any("leg 0 -> 1" in p and "geofence" in p for p in problems), problems
+    around = ViewSet(np.array([[-35.0, 30.0, 40.0], [-35.0, -35.0, 40.0], [35.0, -35.0, 40.0],
+                               [35.0, 30.0, 40.0]]), np.stack([gimbal_to_optical(0.0, -90.0)] * 4),
+                     views.camera)
+    assert validate_mission(around, MissionLimits(constraints), safety) == []  # along the U
