@@ -16,8 +16,11 @@ REPO = Path(__file__).resolve().parents[1]
 class NodeProcess:
     """A node started as its own process, its log kept for failure messages."""
 
-    def __init__(self, module: str, log_path: Path, params: dict | None = None):
+    def __init__(self, module: str, log_path: Path, params: dict | None = None,
+                 params_file: Path | None = None):
         args = [sys.executable, "-m", module, "--ros-args"]
+        if params_file is not None:  # a /node: ros__parameters: file, as config/*.yaml
+            args += ["--params-file", str(params_file)]
         for name, value in (params or {}).items():
             args += ["-p", f"{name}:={value}"]
         self.log_path = log_path

@@ -74,10 +74,9 @@ def test_sigint_during_a_plan_stops_the_process_within_seconds(isolated_ros, tmp
     assert "shutting down" in answer.result().result.message
 
 
-@pytest.mark.timeout(120)
-def test_the_learned_predictor_plans_with_the_weights_file_it_is_given(isolated_ros, tmp_path):
-    """view_planner loads `weights` as recon_predictor does: a missing file makes a plan with
-    the learned predictor fail with PREDICTOR_FAILED naming it (the shipped file would plan)."""
+def _plan_once(isolated_ros, tmp_path, parameters: dict, params_file=None, **goal_fields):
+    """One PlanAcquisition goal, on the wall-and-ground proxy, to a view_planner process started
+    with ``parameters`` (and ``params_file``): its result."""
     import rclpy
     from rclpy.action import ActionClient
     from rclpy.executors import SingleThreadedExecutor
@@ -86,12 +85,12 @@ def test_the_learned_predictor_plans_with_the_weights_file_it_is_given(isolated_
     from recon_interfaces.action import PlanAcquisition
     from recon_interfaces.msg import ProxyMesh
 
-    missing = tmp_path / "not_trained.pt"
     planner = NodeProcess("view_planner_node.node", tmp_path / "view_planner.log",
-                          {"sample_spacing": 5.0, "tour_time_limit_s": 0.2, "weights": str(missing)})
-    node = rclpy.create_node("view_planner_weights_test", context=isolated_ros)
+                          {"sample_spacing": 5.0, "tour_time_limit_s": 0.2, **parameters}, params_file)
+    node = rclpy.create_node("view_planner_parameters_test", context=isolated_ros)
     executor = SingleThreadedExecutor(context=isolated_ros)
     executor.add_node(node)
+    answer = None
     try:
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -101,10 +100,9 @@ def test_the_learned_predictor_plans_with_the_weights_file_it_is_given(isolated_
         node.create_publisher(ProxyMesh, "/proxy/mesh", latched).publish(fill_mesh(ProxyMesh(), mesh))
         action = ActionClient(node, PlanAcquisition, "/view_planner/plan")
         assert action.wait_for_server(timeout_sec=60.0), planner.output()
-        goal = PlanAcquisition.Goal(planner="oblique", predictor="learned", min_altitude=5.0,
-                                    max_altitude=80.0, flight_altitude=40.0)
+        goal = PlanAcquisition.Goal(min_altitude=5.0, max_altitude=80.0, flight_altitude=40.0,
+                                    **goal_fields)
         goal.home.x, goal.home.y, goal.home.z = 25.0, 25.0, 1.0
-        answer = None
         deadline = time.monotonic() + 60.0
         while answer is None and time.monotonic() < deadline:
             sent = action.send_goal_async(goal)
@@ -123,5 +121,31 @@ def test_the_learned_predictor_plans_with_the_weights_file_it_is_given(isolated_
         node.destroy_node()
         planner.stop()
     assert answer is not None, planner.output()
+    return answer
+
+
+@pytest.mark.timeout(120)
+def test_the_learned_predictor_plans_with_the_weights_file_it_is_given(isolated_ros, tmp_path):
+    """view_planner loads `weights` as recon_predictor does: a missing file makes a plan with
+    the learned predictor fail with PREDICTOR_FAILED naming it (the shipped file would plan)."""
+    from recon_interfaces.action import PlanAcquisition
+
+    missing = tmp_path / "not_trained.pt"
+    answer = _plan_once(isolated_ros, tmp_path, {"weights": str(missing)},
+                        planner="oblique", predictor="learned")
     assert answer.error_code == PlanAcquisition.Result.PREDICTOR_FAILED, answer.message
     assert str(missing) in answer.message, answer.message
+
+
+@pytest.mark.timeout(120)
+def test_planner_parameters_from_the_parameters_file_reach_the_planner(isolated_ros, tmp_path):
+    """`planner_parameters` (config/view_planner.yaml) set a planner's defaults: a bad value
+    there is what the goal's plan refuses, by name."""
+    from recon_interfaces.action import PlanAcquisition
+
+    params = tmp_path / "view_planner.yaml"
+    params.write_text("/view_planner:\n  ros__parameters:\n    planner_parameters: |\n"
+                      "      smith2018: {max_sweeps: -1}\n")
+    answer = _plan_once(isolated_ros, tmp_path, {}, params, planner="smith2018", predictor="smith")
+    assert answer.error_code == PlanAcquisition.Result.INVALID_REQUEST, answer.message
+    assert "max_sweeps" in answer.message, answer.message
