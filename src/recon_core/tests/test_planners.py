@@ -220,6 +220,40 @@ def test_planner_cancel_is_prompt(small):
     assert len(polls) == 41
 
 
+def test_a_large_edit_checks_between_its_parts_and_a_raise_abandons_it(small, monkeypatch):
+    """A cancel must be heard inside one large step (zhou2020's dense start adds hundreds of
+    views at once): the evaluator calls ``check`` between parts of an edit, its values are the
+    same as in one part, and a ``check`` that raises leaves the evaluator as it was."""
+    from recon_core.planning import evaluation
+
+    rng = np.random.default_rng(3)
+    poses = [random_pose(rng, small) for _ in range(40)]
+    whole = small.evaluator("smith", CAMERA)
+    whole.add(poses)
+    monkeypatch.setattr(evaluation, "PREDICT_CHUNK_POINTS", 50)
+    checks = []
+    parted = small.evaluator("smith", CAMERA, check=lambda: checks.append(1))
+    parted.add(poses)
+    affected = int(np.count_nonzero(whole.views_per_point()))
+    assert affected > 150
+    assert len(checks) == 40 // evaluation.CHECK_EVERY_VIEWS + -(-affected // 50)
+    np.testing.assert_allclose(parted.values, whole.values, atol=1e-12)
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_the_fourth():
+        checks.append(1)
+        if len(checks) > 3:
+            raise Stop
+
+    checks.clear()
+    abandoned = small.evaluator("smith", CAMERA, check=stop_at_the_fourth)
+    with pytest.raises(Stop):
+        abandoned.add(poses)
+    assert len(abandoned) == 0 and not abandoned.values.any()
+
+
 # --- safe legs ----------------------------------------------------------------------------
 
 # Downtown: nine 50 m towers on a 36 m grid, streets 20 m wide.

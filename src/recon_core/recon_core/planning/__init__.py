@@ -8,7 +8,7 @@ A new planner is one decorated function::
 
 ``NameConfig`` is a dataclass with a docstring per field: its parameters, set by name from the
 CLI, config/*.yaml or the PlanAcquisition goal. The planner proposes viewpoints, guided by
-``context.evaluator(request.predictor, request.camera)`` (incremental predicted
+``context.evaluator(request.predictor, request.camera, progress.check_canceled)`` (incremental predicted
 reconstructability); :func:`plan_acquisition` then applies the safety constraints, the image
 and flight-time limits, orders the views into a tour whose legs keep the clearance, and scores
 the plan.

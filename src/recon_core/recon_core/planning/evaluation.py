@@ -17,6 +17,7 @@ section 4, whose per-point encoder sees only the point's visible views).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,6 +55,14 @@ class Edit:
     """Their predicted reconstructability after the edit."""
 
 
+PREDICT_CHUNK_POINTS = 1024
+"""Points predicted between two ``check`` calls of a large edit: at most about 0.75 s of the
+learned predictor on the 2-core build machine (1,358-6,070 points/s on planners' requests,
+README "Learned predictor")."""
+CHECK_EVERY_VIEWS = 16
+"""New views whose visibility is computed between two ``check`` calls."""
+
+
 class IncrementalEvaluator:
     """The views of a plan under construction, each with its cached visibility, and the
     per-point predicted reconstructability they give. Views are addressed by a slot id that
@@ -61,7 +70,8 @@ class IncrementalEvaluator:
 
     def __init__(self, points: np.ndarray, normals: np.ndarray, camera: CameraModel,
                  caster: RayCaster, predictor: Predictor,
-                 visibility: VisibilityConfig | None = None):
+                 visibility: VisibilityConfig | None = None,
+                 check: Callable[[], None] | None = None):
         self.points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         self.normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
         self.camera = camera
@@ -70,6 +80,10 @@ class IncrementalEvaluator:
         self.visibility_config = visibility or VisibilityConfig()
         self.grid = PointGrid.build(self.points, self.visibility_config.cull_cell_m)
         """The points' culling grid, built once for every visibility query."""
+        self.check = check or (lambda: None)
+        """Called between the parts of a large edit (every CHECK_EVERY_VIEWS new views and
+        PREDICT_CHUNK_POINTS predicted points); raises to abandon the edit, so a cancel is
+        heard within about a second also in one large step (zhou2020's dense start)."""
         self.values = np.zeros(len(self.points))
         self.points_predicted = 0
         """Point predictions made so far (the work counter the benchmark divides by)."""
@@ -138,7 +152,12 @@ class IncrementalEvaluator:
                  add_seen: tuple[np.ndarray, ...] | None = None) -> Edit:
         """Predict the affected points after removing and adding views, changing nothing."""
         if add_seen is None:
-            add_seen = tuple(self.visible_points(pose) for pose in add)
+            seen = []
+            for k, pose in enumerate(add):
+                if k % CHECK_EVERY_VIEWS == CHECK_EVERY_VIEWS - 1:
+                    self.check()
+                seen.append(self.visible_points(pose))
+            add_seen = tuple(seen)
         parts = [self.seen_by(slot) for slot in remove] + list(add_seen)
         affected = np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
         values = self._predict(affected, tuple(remove), tuple(add), tuple(add_seen))
@@ -222,9 +241,18 @@ class IncrementalEvaluator:
 
     def _predict(self, affected: np.ndarray, removed: tuple[int, ...], added: tuple[Pose, ...],
                  added_seen: tuple[np.ndarray, ...]) -> np.ndarray:
-        """The predictor on the affected points, with the views that see them after the edit."""
+        """The predictor on the affected points, with the views that see them after the edit
+        (in parts of PREDICT_CHUNK_POINTS points, ``check`` between them: each point's value
+        depends on its own views only)."""
         if len(affected) == 0:
             return np.zeros(0)
+        if len(affected) > PREDICT_CHUNK_POINTS:
+            parts = []
+            for start in range(0, len(affected), PREDICT_CHUNK_POINTS):
+                self.check()
+                parts.append(self._predict(affected[start:start + PREDICT_CHUNK_POINTS], removed,
+                                           added, added_seen))
+            return np.concatenate(parts)
         mask = np.zeros(len(self.points), dtype=bool)
         mask[affected] = True
         point, slot = self.pairs()

@@ -246,7 +246,7 @@ def points_to_draw(config: IterativeConfig, max_images: int, num_views: int) -> 
 def plan_iterative(context: PlanningContext, request: PlanRequest, config: IterativeConfig,
                    progress: Progress) -> ViewSet:
     constraints = request.constraints
-    evaluator = context.evaluator(request.predictor, request.camera)
+    evaluator = context.evaluator(request.predictor, request.camera, progress.check_canceled)
     target = target_for(request.predictor, config.target)
     rng = np.random.default_rng(config.seed)
     neighbours = min(config.neighbours, len(evaluator.points))

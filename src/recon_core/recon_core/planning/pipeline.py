@@ -118,13 +118,15 @@ class PlanningContext:
                                 "(view_planner: preflight_dir; recon plan --preflight-dir)")
         return bind_preflight(predictor, self.preflight, self.caster)
 
-    def evaluator(self, predictor: str, camera: CameraModel) -> IncrementalEvaluator:
-        """An empty incremental evaluator over the sample points."""
+    def evaluator(self, predictor: str, camera: CameraModel,
+                  check: Callable[[], None] | None = None) -> IncrementalEvaluator:
+        """An empty incremental evaluator over the sample points; ``check`` (e.g.
+        Progress.check_canceled) is called between the parts of its large edits."""
         if self.samples is None or len(self.samples) == 0:
             raise PlanningError(PlanningErrorCode.NO_PROXY,
                                 "the proxy has no sample points to plan for (empty proxy?)")
         return IncrementalEvaluator(self.samples.positions, self.samples.normals, camera,
-                                    self.caster, self.predictor(predictor), self.visibility)
+                                    self.caster, self.predictor(predictor), self.visibility, check)
 
 
 class Progress:
@@ -449,7 +451,7 @@ def _trim(views: ViewSet, keep: int, context: PlanningContext, request: PlanRequ
           progress: Progress) -> ViewSet:
     """The ``keep`` views whose removal costs least in predicted reconstructability (the
     min-max elimination run past its threshold), next to the views already flown."""
-    evaluator = context.evaluator(request.predictor, request.camera)
+    evaluator = context.evaluator(request.predictor, request.camera, progress.check_canceled)
     flown = len(evaluator.add(poses_of(request.flown)))
     movable = evaluator.add(poses_of(views))
     eliminate_redundant(evaluator, target_for(request.predictor, 0.0), keep + flown,
@@ -555,7 +557,7 @@ def score_views(context: PlanningContext, request: PlanRequest, views: ViewSet,
     if context.samples is None or len(context.samples) == 0:
         return None
     progress.check_canceled()
-    evaluator = context.evaluator(request.predictor, request.camera)
+    evaluator = context.evaluator(request.predictor, request.camera, progress.check_canceled)
     try:
         evaluator.add(poses_of(request.flown) + poses_of(views))
     except PredictionError as error:

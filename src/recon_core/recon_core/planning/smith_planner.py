@@ -116,7 +116,7 @@ def plan_smith2018(context: PlanningContext, request: PlanRequest, config: Smith
                                fill_budget=config.fill_budget)
     if len(initial) == 0:
         return initial
-    evaluator = context.evaluator(request.predictor, request.camera)
+    evaluator = context.evaluator(request.predictor, request.camera, progress.check_canceled)
     slots = evaluator.add([pose_from(p, 0.0, -90.0) for p in initial.positions])
     progress.report_values(1, evaluator)
     settings = AdjustSettings(config.step_m, config.step_deg, config.evaluations_per_view,

@@ -99,7 +99,7 @@ def normal_views(context: PlanningContext, point_index: np.ndarray, config: Zhou
 def plan_zhou2020(context: PlanningContext, request: PlanRequest, config: Zhou2020Config,
                   progress: Progress) -> ViewSet:
     constraints = request.constraints
-    evaluator = context.evaluator(request.predictor, request.camera)
+    evaluator = context.evaluator(request.predictor, request.camera, progress.check_canceled)
     poses = normal_views(context, thin_points(context.samples.positions, config.init_spacing),
                          config, constraints)
     progress.check_canceled()
