@@ -162,8 +162,8 @@ def test_a_work_limit_stops_the_search_early_and_at_the_same_plan_every_time(sma
     which a time limit on a loaded machine does not. The result reports the work."""
     made = []
 
-    def recording(predictor, camera):
-        made.append(make(predictor, camera))
+    def recording(predictor, camera, check=None):
+        made.append(make(predictor, camera, check))
         return made[-1]
 
     make = small.evaluator
