@@ -186,6 +186,15 @@ def test_bf16_inference_ranks_like_fp32_on_a_sample_file(trained):
     assert not np.array_equal(outputs["fp32"], outputs["bf16"])  # bf16 really ran
 
 
+def test_eval_predictor_on_a_split_the_dataset_lacks_names_the_splits_it_has(trained):
+    from recon_core.learning.evaluate import evaluate_predictor
+
+    dataset, run, _, _ = trained
+    lacking = r"no sample files in split 'val_2'.*its splits: .*test.*--split all"
+    with pytest.raises(ValueError, match=lacking):
+        evaluate_predictor(dataset, run / WEIGHTS, split="val_2")
+
+
 def test_train_command_and_config_errors(tmp_path):
     (tmp_path / "bad.json").write_text(json.dumps({"preset": "tiny", "epochs": 3}))
     with pytest.raises(ValueError, match="unknown training config fields"):

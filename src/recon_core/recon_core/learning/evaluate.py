@@ -51,7 +51,10 @@ def evaluate_predictor(dataset: Path, weights: Path | None = None, split: str = 
     manifest = read_manifest(Path(dataset))
     entries = [e for e in manifest["samples"] if split == "all" or e["split"] == split]
     if not entries:
-        raise ValueError(f"{dataset} has no sample files in split {split!r}")
+        splits = sorted({e["split"] for e in manifest["samples"]})
+        raise ValueError(f"{dataset} has no sample files in split {split!r} (its splits: "
+                         f"{', '.join(splits) or 'none'}); --split all evaluates every file, e.g. "
+                         "of a dataset made from a CityJSON file alone, whose scenes are all 'train'")
     accuracy_levels = set(json.loads(model.training.get("config", "{}")).get(
         "phase1_levels", ACCURACY_LEVELS))
     rows, pairs = [], {target: ([], []) for target in TARGETS}
