@@ -90,12 +90,13 @@ def _xyz_arg(text: str) -> tuple[float, float, float]:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
+    import dataclasses
     import shutil
     import tempfile
 
     from recon_core.flight.exports import export_plan
     from recon_core.geometry.camera import CameraModel, camera_preset
-    from recon_core.planning import PlanningContext, PlanRequest, plan_acquisition, with_takeoff_home
+    from recon_core.planning import PlanningContext, PlanRequest, plan_acquisition
     from recon_core.planning.constraints import FlightConstraints, geofence_from_geojson
     from recon_core.planning.oblique import ObliqueGridConfig
     from recon_core.planning.parameters import parse_assignments, parse_parameters_text
@@ -133,8 +134,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
         preflight = load_preflight_dir(args.preflight_dir)
     options = PredictorOptions(weights=str(args.weights or ""), image_weights=str(args.image_weights or ""))
     context = PlanningContext(scene.mesh, samples, preflight=preflight, options=options)
-    request = with_takeoff_home(request, context)
     result = plan_acquisition(context, request)
+    request = dataclasses.replace(request, home=result.path[0])  # where it takes off (maybe chosen)
     scores = result.values
     stats = {"planner": args.planner, "predictor": args.predictor, "parameters": parameters,
              "home": np.asarray(request.home).tolist(),

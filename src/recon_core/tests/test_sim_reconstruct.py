@@ -491,17 +491,29 @@ def test_aligned_precision_of_a_noisy_pose_flight_comes_close_to_exact_poses(lab
 
 def test_a_reconstruction_is_judged_by_its_dense_cloud_only_when_that_is_the_denser():
     """A dense stage that fused fewer points than the tie points failed: the tie points are
-    what the labels, the Inter proxy and the planner scores then use."""
+    what the labels, the Inter proxy and the planner scores then use. Counted inside the
+    scene's extent, where the dense stage searched: tie points reach far beyond it."""
     camera = CameraModel.from_hfov(320, 240, 60.0)
     views = ViewSet(np.zeros((1, 3)), np.eye(3)[None], camera)
+    rng = np.random.default_rng(0)
+    extent = (-50.0, -50.0, 50.0, 50.0)
 
-    def made(sparse: int, dense: int) -> Reconstruction:
-        rng = np.random.default_rng(sparse + dense)
-        return Reconstruction(rng.random((sparse, 3)), np.full(sparse, 2), np.zeros(sparse),
-                              rng.random((dense, 3)), views, np.ones(1, bool))
+    def cloud(inside: int, outside: int = 0) -> np.ndarray:
+        near = rng.uniform(-50.0, 50.0, (inside, 3))
+        far = rng.uniform(100.0, 400.0, (outside, 3)) * rng.choice([-1.0, 1.0], (outside, 3))
+        return np.vstack([near, far])
+
+    def made(sparse: np.ndarray, dense: np.ndarray) -> Reconstruction:
+        return Reconstruction(sparse, np.full(len(sparse), 2), np.zeros(len(sparse)), dense, views,
+                              np.ones(1, bool))
 
     for sparse, dense, judged in ((1975, 10, "sparse"), (1975, 0, "sparse"), (1975, 1975, "sparse"),
                                   (1975, 44588, "dense")):
-        reconstruction = made(sparse, dense)
+        reconstruction = made(cloud(sparse), cloud(dense))
         expected = reconstruction.sparse_points if judged == "sparse" else reconstruction.dense_points
-        assert reconstruction.evaluated_points is expected, (sparse, dense)
+        assert reconstruction.evaluated_points() is expected, (sparse, dense)
+        np.testing.assert_array_equal(reconstruction.evaluated_points(extent), expected)
+    # downtown_1's pre-flight: 9,441 dense points, 16,236 tie points of which 1,114 inside.
+    reconstruction = made(cloud(1114, 16236 - 1114), cloud(9441))
+    assert reconstruction.evaluated_points() is reconstruction.sparse_points  # the whole clouds
+    np.testing.assert_array_equal(reconstruction.evaluated_points(extent), reconstruction.dense_points)

@@ -82,8 +82,10 @@ def send(action, goal, cancel_after_s=None, timeout_s=120.0):
 
 
 def goal(planner, **fields):
-    return PlanAcquisition.Goal(planner=planner, predictor="smith", min_altitude=5.0,
+    sent = PlanAcquisition.Goal(planner=planner, predictor="smith", min_altitude=5.0,
                                 max_altitude=80.0, **fields)
+    sent.home.x, sent.home.y, sent.home.z = 25.0, 25.0, 1.0  # open ground: the origin is by a wall
+    return sent
 
 
 @pytest.mark.parametrize("planner, parameters", [

@@ -238,14 +238,19 @@ class Reconstruction:
     def num_registered(self) -> int:
         return int(np.count_nonzero(self.registered))
 
-    @property
-    def evaluated_points(self) -> np.ndarray:
-        """The cloud the reconstruction is judged by (labels, Inter proxies, planner scores):
-        the dense cloud, unless it holds no more points than the tie points. A dense stage
-        that fused fewer points than the sparse one failed (a 20-view flight fused 10 from
-        44,588 raw ones against 1,975 tie points, README "Format 5"), and the tie points
-        describe the scene better."""
-        return self.dense_points if len(self.dense_points) > len(self.sparse_points) else self.sparse_points
+    def evaluated_points(self, extent=None) -> np.ndarray:
+        """The cloud the reconstruction is judged by (labels, Inter proxies, planner scores),
+        cut to ``extent`` (map xmin, ymin, xmax, ymax) when given: the dense cloud, unless it
+        holds no more points there than the tie points. A dense stage that fused fewer
+        points than the sparse one failed (a 20-view flight fused 10 from 44,588 raw ones
+        against 1,975 tie points, README "Format 5"), and the tie points describe the scene
+        better. The counts are compared inside the extent: the dense cloud is searched only
+        there, while tie points reach far beyond (downtown_1's pre-flight: 9,441 dense points
+        against 16,236 tie points, of which 1,114 lie inside)."""
+        dense, sparse = self.dense_points, self.sparse_points
+        if extent is not None:
+            dense, sparse = dense[inside_extent(dense, extent)], sparse[inside_extent(sparse, extent)]
+        return dense if len(dense) > len(sparse) else sparse
 
 
 # ------------------------------------------------------------------------------------------------

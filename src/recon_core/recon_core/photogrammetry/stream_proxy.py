@@ -29,7 +29,7 @@ import trimesh
 
 from recon_core.geometry.camera import CameraModel, ViewSet
 from recon_core.photogrammetry.height_field import proxy_from_points
-from recon_core.photogrammetry.reconstruct import ReconstructionConfig, inside_extent, reconstruct
+from recon_core.photogrammetry.reconstruct import ReconstructionConfig, reconstruct
 
 ENCODINGS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
 """sensor_msgs/Image encodings the builder reads, with their channel counts."""
@@ -242,9 +242,7 @@ class StreamProxyBuilder:
             extent = (float(low[0]), float(low[1]), float(high[0]), float(high[1]))
         result = reconstruct([f[1] for f in frames], views, workdir, self.config.reconstruction,
                              progress=progress, dense_extent=extent)
-        points = result.evaluated_points
-        if extent is not None:
-            points = points[inside_extent(points, extent)]
+        points = result.evaluated_points(extent)
         if len(points) == 0:
             raise ValueError(f"the {len(frames)} images reconstructed no points ({result.stats})")
         ground = float(np.percentile(points[:, 2], 2)) if ground_z is None else float(ground_z)

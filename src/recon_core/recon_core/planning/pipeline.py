@@ -486,12 +486,15 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
     started = time.perf_counter()
     progress = progress or Progress()
     _validate(request, context)
-    request = with_takeoff_home(request, context)
-    _validate_home(request, context)
-    constraints = request.constraints
     entry = PLANNERS[request.planner]
     try:
         config = planner_config(request)
+    except ValueError as error:
+        raise PlanningError(PlanningErrorCode.INVALID_REQUEST, str(error)) from None
+    request = with_takeoff_home(request, context)
+    _validate_home(request, context)
+    constraints = request.constraints
+    try:
         proposal = entry.plan(context, request, config, progress)
     except ValueError as error:
         raise PlanningError(PlanningErrorCode.INVALID_REQUEST, str(error)) from None

@@ -49,7 +49,6 @@ from recon_core.photogrammetry.height_field import proxy_from_points
 from recon_core.photogrammetry.reconstruct import (
     Reconstruction,
     ReconstructionConfig,
-    inside_extent,
     reconstruct,
 )
 from recon_core.prediction.heuristics import smith_reconstructability
@@ -86,8 +85,8 @@ and poses in every sample file, per-scene splits, thresholds from the resolution
 proxies change with it (the close partners' ties are also broken in a stable order now,
 which changes some pairs of noise-free grids).
 5: a reconstruction is judged by its dense cloud only when that holds more points than its
-tie points (Reconstruction.evaluated_points; before: whenever it held any); the labels and
-Inter proxies of flights whose dense stage fused fewer points change with it."""
+tie points inside the scene (Reconstruction.evaluated_points; before: whenever it held any);
+the labels and Inter proxies of flights whose dense stage fused fewer points change with it."""
 FORMAT_FILE = "format.json"
 """Written when a dataset is started, so an unfinished one is not finished by another chain."""
 
@@ -286,9 +285,9 @@ def _inter_proxy(out: Path, scene: SimScene, config: SimConfig) -> trimesh.Trime
     """Mesh of the reconstruction of a rapid, sparse oblique pre-flight (paper: Inter)."""
     flight = out / "flights" / scene.name / config.preflight.name
     reconstruction = fly_and_reconstruct(flight, scene, config.preflight, config)
-    points = reconstruction.evaluated_points
+    points = reconstruction.evaluated_points(scene.extent)
     try:
-        return proxy_from_points(points[inside_extent(points, scene.extent)], ground_z=scene.ground_z)
+        return proxy_from_points(points, ground_z=scene.ground_z)
     except ValueError as error:
         raise ValueError(f"scene {scene.name}: the pre-flight reconstruction ({reconstruction.stats}) "
                          f"cannot make an Inter proxy: {error}") from error
@@ -427,8 +426,7 @@ def label_flight(out: Path, scene_spec: SceneSpec, spec: TrajectorySpec, config:
     views = load_views(flight / "views.json")
     truth_file = np.load(_scene_dir(out, scene_spec) / "truth_samples.npz")
     truth_path = flight / "truth.npz"
-    points = reconstruction.evaluated_points
-    points = points[inside_extent(points, scene.extent)]  # the ground beyond is not the scene
+    points = reconstruction.evaluated_points(scene.extent)  # the ground beyond is not the scene
     if len(points) > config.max_evaluated_points:
         keep = np.random.default_rng(config.seed).choice(len(points), config.max_evaluated_points,
                                                          replace=False)

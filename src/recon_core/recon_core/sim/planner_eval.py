@@ -32,7 +32,6 @@ from recon_core.geometry.camera import ViewSet
 from recon_core.geometry.sampling import sample_surface
 from recon_core.geometry.views_io import load_views, save_views
 from recon_core.metrics import quality_from_distances
-from recon_core.photogrammetry.reconstruct import inside_extent
 from recon_core.planning import PLANNERS, PlanningContext, PlanRequest, plan_acquisition
 from recon_core.planning.constraints import FlightConstraints, SafetyChecker, flight_path
 from recon_core.planning.oblique import ObliqueGridConfig
@@ -239,8 +238,7 @@ def score_flight(directory: Path, scene, truth_samples: np.ndarray, sim: SimConf
     so a second call only scores again."""
     reconstruction = reconstruct_flight(directory, scene, sim)
     views = load_views(directory / "views.json")
-    points = reconstruction.evaluated_points
-    points = points[inside_extent(points, scene.extent)]
+    points = reconstruction.evaluated_points(scene.extent)
     alignment = align_to_truth(points, scene.mesh, seed=sim.seed)
     truth = evaluate(alignment.apply(points), scene.mesh, truth_samples, threshold)
     quality = quality_from_distances(truth.accuracy_m, truth.completeness_m, threshold)
