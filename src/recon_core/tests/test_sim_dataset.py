@@ -142,7 +142,7 @@ def test_errors_shrink_without_pose_noise(tmp_path, tiny):
     import trimesh
 
     from recon_core.geometry.views_io import load_views
-    from recon_core.photogrammetry.reconstruct import reconstruct
+    from recon_core.photogrammetry.reconstruct import inside_extent, reconstruct
     from recon_core.sim.render import POSE_NOISE_PRESETS, perturb_poses
 
     out, _, _ = tiny
@@ -157,8 +157,8 @@ def test_errors_shrink_without_pose_noise(tmp_path, tiny):
 
     def median_errors(recorded, name):
         result = reconstruct(images, recorded, tmp_path / name, config)
-        sparse = result.sparse_points[dataset.inside_extent(result.sparse_points, extent)]
-        dense = result.dense_points[dataset.inside_extent(result.dense_points, extent)][::20]
+        sparse = result.sparse_points[inside_extent(result.sparse_points, extent)]
+        dense = result.dense_points[inside_extent(result.dense_points, extent)][::20]
         return (np.median(np.abs(surface.on_surface(sparse)[1])),
                 np.median(np.abs(surface.on_surface(dense)[1])))
 
