@@ -15,16 +15,28 @@ from ros_helpers import NodeProcess
 from recon_core.msgconv import fill_mesh
 
 
+def _publish_wall_proxy(node) -> None:
+    """The tests' proxy on /proxy/mesh, latched: 80 m of ground and a 24 m wall by the origin."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    from recon_interfaces.msg import ProxyMesh
+
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    mesh = trimesh.util.concatenate([
+        trimesh.creation.box((80, 80, 1)).apply_translation([0, 0, 0.5]),
+        trimesh.creation.box((14, 14, 24)).apply_translation([-12, 0, 13])])
+    node.create_publisher(ProxyMesh, "/proxy/mesh", latched).publish(fill_mesh(ProxyMesh(), mesh))
+
+
 @pytest.mark.timeout(120)
 def test_sigint_during_a_plan_stops_the_process_within_seconds(isolated_ros, tmp_path):
     import rclpy
     from action_msgs.msg import GoalStatus
     from rclpy.action import ActionClient
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
     from recon_interfaces.action import PlanAcquisition
-    from recon_interfaces.msg import ProxyMesh
 
     planner = NodeProcess("view_planner_node.node", tmp_path / "view_planner.log",
                           {"sample_spacing": 5.0, "tour_time_limit_s": 0.2})
@@ -32,12 +44,7 @@ def test_sigint_during_a_plan_stops_the_process_within_seconds(isolated_ros, tmp
     executor = SingleThreadedExecutor(context=isolated_ros)
     executor.add_node(node)
     try:
-        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        mesh = trimesh.util.concatenate([
-            trimesh.creation.box((80, 80, 1)).apply_translation([0, 0, 0.5]),
-            trimesh.creation.box((14, 14, 24)).apply_translation([-12, 0, 13])])
-        node.create_publisher(ProxyMesh, "/proxy/mesh", latched).publish(fill_mesh(ProxyMesh(), mesh))
+        _publish_wall_proxy(node)
         action = ActionClient(node, PlanAcquisition, "/view_planner/plan")
         assert action.wait_for_server(timeout_sec=60.0), planner.output()
         # A search far longer than the test's patience: the node stops only if it gives up.
@@ -80,10 +87,8 @@ def _plan_once(isolated_ros, tmp_path, parameters: dict, params_file=None, **goa
     import rclpy
     from rclpy.action import ActionClient
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
     from recon_interfaces.action import PlanAcquisition
-    from recon_interfaces.msg import ProxyMesh
 
     planner = NodeProcess("view_planner_node.node", tmp_path / "view_planner.log",
                           {"sample_spacing": 5.0, "tour_time_limit_s": 0.2, **parameters}, params_file)
@@ -92,12 +97,7 @@ def _plan_once(isolated_ros, tmp_path, parameters: dict, params_file=None, **goa
     executor.add_node(node)
     answer = None
     try:
-        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        mesh = trimesh.util.concatenate([
-            trimesh.creation.box((80, 80, 1)).apply_translation([0, 0, 0.5]),
-            trimesh.creation.box((14, 14, 24)).apply_translation([-12, 0, 13])])
-        node.create_publisher(ProxyMesh, "/proxy/mesh", latched).publish(fill_mesh(ProxyMesh(), mesh))
+        _publish_wall_proxy(node)
         action = ActionClient(node, PlanAcquisition, "/view_planner/plan")
         assert action.wait_for_server(timeout_sec=60.0), planner.output()
         goal = PlanAcquisition.Goal(min_altitude=5.0, max_altitude=80.0, flight_altitude=40.0,
