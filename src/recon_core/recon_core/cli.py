@@ -154,7 +154,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
                               f"{args.planner} plan, {len(result.views)} views",
                               scores, samples.positions, geofence=geofence, stats=stats)
         if args.battery_minutes > 0:
-            stats["sorties"] = _write_sorties(staging / "sorties", result.views, request, scene, args)
+            stats["sorties"] = _write_sorties(staging / "sorties", result.views, request, scene,
+                                               context.safety, args)
         np.savez_compressed(staging / "reconstructability.npz", points=samples.positions,
                             normals=samples.normals, values=scores, predictor=args.predictor)
         (staging / "summary.json").write_text(json.dumps(stats, indent=2), encoding="utf-8")
@@ -177,13 +178,17 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write_sorties(directory: Path, views, request, scene, args: argparse.Namespace) -> list[dict]:
-    """One export folder per battery sortie (flight/sorties.py), numbered from 01."""
+def _write_sorties(directory: Path, views, request, scene, safety,
+                   args: argparse.Namespace) -> list[dict]:
+    """One export folder per battery sortie (flight/sorties.py), numbered from 01, cut only
+    where the legs from and to home are safe."""
     from recon_core.flight.exports import export_plan
-    from recon_core.flight.sorties import sortie_path, split_into_sorties
+    from recon_core.flight.sorties import home_legs_ok, sortie_path, split_into_sorties
 
+    may_begin, may_end = home_legs_ok(safety, views.positions, request.home, request.constraints)
     sorties = split_into_sorties(views, request.home, args.speed, request.photo_time_s,
-                                 60.0 * args.battery_minutes, args.battery_reserve)
+                                 60.0 * args.battery_minutes, args.battery_reserve,
+                                 may_begin, may_end)
     records = []
     for k, sortie in enumerate(sorties, start=1):
         part = views.subset(np.arange(sortie.start, sortie.stop))

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from recon_core.flight.sorties import sortie_time, split_into_sorties
+from recon_core.flight.sorties import home_legs_ok, sortie_time, split_into_sorties
 from recon_core.geometry.camera import CameraModel, ViewSet
 from recon_core.geometry.frames import gimbal_to_optical
+from recon_core.planning.constraints import FlightConstraints, SafetyChecker, flight_path
 
 HOME = np.array([0.0, 0.0, 2.0])
 
@@ -52,6 +53,40 @@ def test_a_viewpoint_beyond_one_battery_is_an_error():
         split_into_sorties(views, HOME, 8.0, 2.0, 600.0)
     with pytest.raises(ValueError, match="reserve"):
         split_into_sorties(views, HOME, 8.0, 2.0, 600.0, reserve_fraction=1.0)
+
+
+def test_sorties_are_cut_only_where_the_ways_from_and_to_home_are_clear():
+    """A tower stands between home and the middle of every row of a survey behind it: a
+    sortie that began or ended there would fly its level leg from home through the tower."""
+    tower = trimesh.util.concatenate([
+        trimesh.creation.box((400, 300, 1)).apply_translation([100, 0, -0.5]),
+        trimesh.creation.box((8, 8, 60)).apply_translation([40, 0, 30])])
+    safety, constraints = SafetyChecker(tower), FlightConstraints(min_distance_to_proxy=8.0)
+    positions = []
+    for r in range(6):  # rows along y behind the tower, in lawn-mower order
+        ys = np.arange(-90.0, 91.0, 15.0)
+        positions += [[90.0 + 15.0 * r, y, 40.0] for y in (ys if r % 2 == 0 else ys[::-1])]
+    views = ViewSet(np.array(positions), np.stack([gimbal_to_optical(0.0, -90.0)] * len(positions)),
+                    CameraModel.from_hfov(640, 480, 70.0))
+    home = np.array([0.0, 0.0, 0.0])
+    assert len(safety.unsafe_legs(views.positions, constraints)) == 0  # the survey itself is clear
+
+    def blocked(sorties):  # the path the mission bridge checks before a sortie may fly
+        return [k for k, s in enumerate(sorties) if len(safety.unsafe_legs(
+            flight_path(views.positions[s.start:s.stop], home, 8.0), constraints))]
+
+    battery_s = 150.0
+    # Cut by time alone, some sortie flies through the tower (the setup matters).
+    assert blocked(split_into_sorties(views, home, 8.0, 2.0, battery_s))
+    may_begin, may_end = home_legs_ok(safety, views.positions, home, constraints)
+    assert not may_begin.all() and may_begin.any()
+    sorties = split_into_sorties(views, home, 8.0, 2.0, battery_s, 0.2, may_begin, may_end)
+    assert len(sorties) >= 2 and blocked(sorties) == []
+    assert sorties[0].start == 0 and sorties[-1].stop == len(views)
+    assert all(a.stop == b.start for a, b in zip(sorties, sorties[1:]))  # no photo skipped or repeated
+    assert all(s.flight_time_s <= battery_s * 0.8 for s in sorties)
+    with pytest.raises(ValueError, match="no safe place to end"):
+        split_into_sorties(views, home, 8.0, 2.0, battery_s, 0.2, may_begin, np.zeros(len(views), bool))
 
 
 def test_plan_writes_one_export_per_sortie(tmp_path):
