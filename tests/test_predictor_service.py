@@ -132,6 +132,8 @@ def test_each_answer_is_published_as_a_point_cloud(predictor):
     (dict(max_range=-5.0), "INVALID_REQUEST"),
     (dict(camera="zero focal"), "INVALID_REQUEST"),
     (dict(points=np.zeros((6000, 3)), normals=np.tile([0, 0, 1.0], (6000, 1))), "TOO_LARGE"),
+    (dict(view_positions=np.zeros((201, 3)), view_orientations=np.tile([0, 0, 0, 1.0], (201, 1))),
+     "TOO_LARGE"),  # over max_views
     (dict(use_images=True), "INVALID_REQUEST"),  # smith takes no images
     (dict(predictor="learned", use_images=True), "MODEL_UNAVAILABLE"),  # no pre-flight here
 ])
@@ -154,3 +156,62 @@ def test_error_codes_match_the_core():
     for code in PredictionErrorCode:
         assert getattr(PredictReconstructability.Response, code.name) == code.value
 
+
+
+def test_unusable_proxies_are_refused_and_the_server_stays_up(isolated_ros, tmp_path):
+    """An empty proxy, and one too large to sample, replace the proxy the server held:
+    requests get NO_PROXY with the reason (answering on the old one would predict for a stale
+    scene); the process keeps serving and takes a usable proxy afterwards. (On a DDS domain of
+    its own: the module's server must not receive these proxies.)"""
+    import rclpy
+    import trimesh
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    from recon_core.msgconv import fill_mesh
+    from recon_interfaces.msg import ProxyMesh
+    from recon_interfaces.srv import PredictReconstructability
+
+    server = NodeProcess("recon_predictor_node.node", tmp_path / "recon_predictor.log",
+                         {"sample_spacing": 1.0})
+    node = rclpy.create_node("predictor_refusal_client", context=isolated_ros)
+    executor = SingleThreadedExecutor(context=isolated_ros)
+    executor.add_node(node)
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    publisher = node.create_publisher(ProxyMesh, "/proxy/mesh", latched)
+    client = node.create_client(PredictReconstructability, "/recon_predictor/predict")
+    try:
+        wait_for(lambda: client.wait_for_service(timeout_sec=0.2), 60.0, "the predict service",
+                 server)
+        positions, quats = oblique_views()
+
+        def call():
+            request = PredictReconstructability.Request(predictor="visible_count")
+            fill_camera(request.camera, CAMERA)
+            request.view_positions = float32_field(positions)
+            request.view_orientations = float32_field(quats)
+            future = client.call_async(request)
+            executor.spin_until_future_complete(future, timeout_sec=60.0)
+            assert future.done(), "no answer within 60 s"
+            return future.result()
+
+        usable = fill_mesh(ProxyMesh(), trimesh.creation.box((60, 60, 1)))
+        huge = fill_mesh(ProxyMesh(), trimesh.creation.box((1500, 1500, 1)))  # ~4.5 M points at 1 m
+        for k, (unusable, words) in enumerate(((ProxyMesh(), "whole triangles"),
+                                               (huge, "over the limit"))):
+            publisher.publish(usable)
+            wait_for(lambda k=k: server.output().count("proxy from /proxy/mesh") == k + 1, 30.0,
+                     "the usable proxy", server)
+            assert call().error_code == PredictReconstructability.Response.OK
+            publisher.publish(unusable)
+            wait_for(lambda k=k: server.output().count("refusing the proxy") == k + 1, 60.0,
+                     "the refusal", server)
+            answer = call()
+            assert answer.error_code == PredictReconstructability.Response.NO_PROXY, answer.message
+            assert words in answer.message
+            assert server.process.poll() is None  # still serving
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        assert server.stop() == 0 or server.process.returncode in (-15,), server.output()

@@ -149,3 +149,16 @@ def test_planner_parameters_from_the_parameters_file_reach_the_planner(isolated_
     answer = _plan_once(isolated_ros, tmp_path, {}, params, planner="smith2018", predictor="smith")
     assert answer.error_code == PlanAcquisition.Result.INVALID_REQUEST, answer.message
     assert "max_sweeps" in answer.message, answer.message
+
+
+@pytest.mark.parametrize("module", ["view_planner_node.node", "recon_predictor_node.node"])
+def test_a_bad_predictor_option_stops_the_node_at_start_with_the_reason(isolated_ros, tmp_path, module):
+    """Both predicting nodes check the learned predictor's options when they start, instead
+    of answering every request with an error about a server setting."""
+    node = NodeProcess(module, tmp_path / "node.log", {"target": "beauty"})
+    try:
+        node.process.wait(60)
+    finally:
+        node.stop()
+    assert node.process.returncode != 0
+    assert "target must be one of ('completeness', 'accuracy'), got 'beauty'" in node.output()

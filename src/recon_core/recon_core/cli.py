@@ -554,7 +554,10 @@ def build_parser() -> argparse.ArgumentParser:
     eval_predictor.add_argument("--weights", type=Path, default=None,
                                 help="weights file (default: the shipped model)")
     eval_predictor.add_argument("--image-weights", type=Path, default=None,
-                                help="learned_images weights (default: the shipped one, if any)")
+                                help="learned_images weights (default: the shipped one, when "
+                                     "--weights is not given; with --weights, the learned_images "
+                                     "column is empty unless this names the image branch trained "
+                                     "on them)")
     eval_predictor.add_argument("--split", choices=["test", "train", "all"], default="test")
     eval_predictor.add_argument("--device", default="auto")
     eval_predictor.add_argument("--out", type=Path, required=True,
@@ -627,7 +630,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         return args.run(args)
-    except (SceneLoadError, PredictionError, PlanningError, ValueError, OSError) as error:
+    except (PredictionError, PlanningError) as error:  # the code a node would answer with
+        print(f"recon {args.command}: error {error.code.name}: {error.message}", file=sys.stderr)
+        return 2
+    except (SceneLoadError, ValueError, OSError) as error:
         print(f"recon {args.command}: error: {error}", file=sys.stderr)
         return 2
 

@@ -13,7 +13,12 @@ from recon_core.geometry.sampling import sample_surface
 from recon_core.geometry.visibility import RayCaster, compute_visibility
 from recon_core.prediction import learned
 from recon_core.prediction.features import NUM_FEATURES
-from recon_core.prediction.predictors import PredictionEngine, PredictorOptions, make_predictor
+from recon_core.prediction.predictors import (
+    SERVED_TARGETS,
+    PredictionEngine,
+    PredictorOptions,
+    make_predictor,
+)
 
 SMALL = learned.NetworkConfig(width=32, feedforward=64, max_views=8)
 SCALES = {"accuracy": learned.TargetScale("log", 3.0, 1.0),
@@ -114,9 +119,10 @@ def test_learned_errors_are_codes(served, tmp_path):
     with pytest.raises(PredictionError) as error:
         make_predictor("learned", PredictorOptions(weights=str(tmp_path / "none.pt")))
     assert error.value.code == Code.MODEL_UNAVAILABLE and "does not exist" in error.value.message
-    with pytest.raises(PredictionError) as error:
-        make_predictor("learned", PredictorOptions(weights=str(path), precision="fp8"))
-    assert error.value.code == Code.MODEL_UNAVAILABLE
+    assert set(SERVED_TARGETS) == set(learned.TARGETS)
+    for bad in (dict(precision="fp8"), dict(target="beauty"), dict(batch_size=0), dict(threads=-1)):
+        with pytest.raises(ValueError, match=next(iter(bad))):  # where it is set, not per request
+            PredictorOptions(weights=str(path), **bad)
     predictor = make_predictor("learned", PredictorOptions(weights=str(path)))
     visibility = compute_visibility(samples.positions, samples.normals, views, RayCaster(mesh))
     assert np.all(np.isfinite(predictor.predict(samples.positions, samples.normals, views,

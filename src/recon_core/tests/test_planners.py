@@ -456,11 +456,13 @@ def test_parameters_are_typed_documented_and_validated():
     (dict(geofence=[(200.0, 200.0), (210.0, 200.0), (210.0, 210.0)]),
      PlanningErrorCode.NO_FEASIBLE_PLAN, "no viewpoints"),
     (dict(max_flight_time_s=5.0), PlanningErrorCode.NO_FEASIBLE_PLAN, "flight time"),
+    (dict(max_images=1), PlanningErrorCode.NO_FEASIBLE_PLAN, "no sample point from two views"),
 ])
 def test_bad_requests_get_clear_codes(small, change, code, words):
     constraints = FlightConstraints(min_altitude=5.0, max_altitude=80.0,
                                     geofence=change.pop("geofence", []),
-                                    max_flight_time_s=change.pop("max_flight_time_s", 0.0))
+                                    max_flight_time_s=change.pop("max_flight_time_s", 0.0),
+                                    max_images=change.pop("max_images", 0))
     request = PlanRequest(camera=CAMERA, planner="smith2018", constraints=constraints,
                           parameters={**FAST["smith2018"], **change.pop("parameters", {})},
                           **change)

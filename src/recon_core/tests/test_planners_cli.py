@@ -61,6 +61,7 @@ def test_plan_bad_parameters_fail_cleanly_and_write_nothing(tmp_path):
     for extra, words in ((["--param", "nope=1"], "unknown parameter 'nope'"),
                          (["--param", "max_sweeps=lots"], "must be an integer"),
                          (["--param", "oops"], "name=value"),
+                         (["--param", "max_sweeps=[1"], "not valid YAML"),
                          (["--predictor", "nope"], "invalid choice")):
         done = run_cli("plan", "--proxy", tmp_path / "proxy.ply", "--planner", "smith2018",
                        "--spacing", 6, *extra, "--out", out)
@@ -70,5 +71,16 @@ def test_plan_bad_parameters_fail_cleanly_and_write_nothing(tmp_path):
     done = run_cli("plan", "--proxy", tmp_path / "proxy.ply", "--planner", "smith2018",
                    "--spacing", 6, "--max-flight-time", 3, "--param", "max_sweeps=0",
                    "--out", out)
-    assert done.returncode == 2 and "flight time" in done.stderr
+    assert done.returncode == 2 and "error NO_FEASIBLE_PLAN" in done.stderr and "flight time" in done.stderr
     assert not out.exists() and list(tmp_path.iterdir()) == [tmp_path / "proxy.ply"]
+
+
+def test_plan_that_fails_while_writing_leaves_nothing_that_looks_complete(tmp_path):
+    """The sorties are cut after the plan's own exports are written: a battery too short for
+    any viewpoint fails there, and the half-written folder must go."""
+    write_scene(tmp_path / "proxy.ply")
+    out = tmp_path / "plan"
+    done = run_cli("plan", "--proxy", tmp_path / "proxy.ply", "--planner", "oblique",
+                   "--spacing", 6, "--tour-time", 0.2, "--battery-minutes", 0.05, "--out", out)
+    assert done.returncode == 2 and "alone needs" in done.stderr, done.stderr
+    assert list(tmp_path.iterdir()) == [tmp_path / "proxy.ply"]  # no plan, no staging folder

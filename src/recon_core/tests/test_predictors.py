@@ -74,6 +74,6 @@ def test_engine_codes_and_default_samples():
 
 def test_registry_is_one_entry_per_predictor():
     assert {"smith", "visible_count", "learned"} <= set(PREDICTORS)
-    assert default_predictor() == ("learned" if SHIPPED_WEIGHTS.is_file() else "smith")
+    assert SHIPPED_WEIGHTS.is_file() and default_predictor() == "learned"  # the weights ship
     with pytest.raises(ValueError, match="twice"):
         register_predictor("smith", "duplicate")(object)

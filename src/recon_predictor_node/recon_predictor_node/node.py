@@ -80,7 +80,10 @@ class ReconPredictorNode(Node):
             max_range_limit=p("max_range_limit", RequestLimits.max_range_limit).value)
         visibility = VisibilityConfig(max_range=p("max_range", 120.0).value,
                                       occlusion_offset=p("occlusion_offset", 0.05).value)
-        options = options_from_parameters(lambda name, default: p(name, default).value)
+        try:
+            options = options_from_parameters(lambda name, default: p(name, default).value)
+        except ValueError as error:
+            raise SystemExit(f"recon_predictor: {error}") from None
         self.default_predictor = p("default_predictor", "").value or default_predictor()
         self.engine = PredictionEngine(visibility=visibility, limits=limits, options=options)
         preflight_dir = p("preflight_dir", "").value
@@ -128,21 +131,30 @@ class ReconPredictorNode(Node):
             return
         self._set_proxy(scene.mesh, f"file {self.proxy_path}")
 
-    def _set_proxy(self, mesh, source: str, samples: CoreSamples | None = None):
-        if samples is None:
+    def _set_proxy(self, mesh, source: str):
+        try:
             samples = sample_surface(mesh, self.sample_spacing, seed=self.sample_seed)
+        except ValueError as error:  # e.g. too large to sample at sample_spacing
+            self._refuse_proxy(source, str(error))
+            return
         self._refresh_preflight()
         self.engine.set_proxy(mesh, samples)
         self.get_logger().info(f"proxy from {source}: {len(mesh.faces)} faces, "
                                f"{len(samples)} sample points")
 
+    def _refuse_proxy(self, source: str, reason: str):
+        self.engine.refuse_proxy(f"{source}: {reason}")
+        self.get_logger().error(f"refusing the proxy from {source}: {reason}; requests get "
+                                "NO_PROXY until a usable proxy arrives")
+
     def _on_proxy(self, msg: ProxyMesh):
+        source = f"/proxy/mesh ({msg.source or 'unnamed'})"
         try:
             mesh = mesh_from_msg(msg)
-        except ValueError as error:
-            self.get_logger().error(f"ignoring /proxy/mesh: {error}")
+        except ValueError as error:  # empty or malformed
+            self._refuse_proxy(source, str(error))
             return
-        self._set_proxy(mesh, f"/proxy/mesh ({msg.source or 'unnamed'})")
+        self._set_proxy(mesh, source)
 
     def _on_samples(self, msg: SamplePoints):
         positions, normals = read_flat(msg.positions, 3), read_flat(msg.normals, 3)

@@ -101,6 +101,8 @@ def test_every_planner_runs_through_the_action(graph, planner, parameters):
     iterations = [f.iteration for f in feedback]
     assert iterations == sorted(iterations)
     assert feedback[-1].mean_reconstructability == pytest.approx(result.mean_reconstructability)
+    assert feedback[-1].p10_reconstructability == pytest.approx(result.p10_reconstructability)
+    assert feedback[-1].num_views == len(result.path.poses) - 2
     assert result.mean_reconstructability > 0 and result.flight_time_s > 0
 
 
@@ -123,3 +125,61 @@ def test_cancel_within_a_second(graph):
                              cancel_after_s=1.0)
     assert result.error_code == PlanAcquisition.Result.CANCELED
     assert waited < 1.0
+
+
+def test_unusable_proxies_are_refused_and_the_node_stays_up():
+    """Before any proxy a bad goal is answered at once (not after proxy_wait_s). An empty
+    proxy, and one too large to sample, replace the usable one the planner held: goals get
+    NO_PROXY with the reason (planning on the old proxy would fly a stale scene), and the node
+    stays up; a usable proxy afterwards plans again."""
+    with pytest.MonkeyPatch.context() as environment:
+        environment.setenv("ROS_DOMAIN_ID", str(random.randint(100, 200)))
+        environment.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        context = rclpy.Context()
+        rclpy.init(args=["--ros-args", "-p", "sample_spacing:=1.0", "-p", "proxy_wait_s:=30.0",
+                         "-p", "tour_time_limit_s:=0.2"], context=context)
+        planner = ViewPlannerNode(context=context)
+        client = rclpy.create_node("view_planner_refusal_client", context=context)
+        executor = MultiThreadedExecutor(num_threads=4, context=context)
+        executor.add_node(planner)
+        executor.add_node(client)
+        spinner = threading.Thread(target=executor.spin, daemon=True)
+        spinner.start()
+        try:
+            action = ActionClient(client, PlanAcquisition, "/view_planner/plan")
+            assert action.wait_for_server(timeout_sec=10.0)
+            started = time.monotonic()
+            result, _, _ = send(action, PlanAcquisition.Goal(planner="nope"))
+            assert result.error_code == PlanAcquisition.Result.UNKNOWN_PLANNER
+            assert time.monotonic() - started < 10.0  # not the 30 s proxy wait
+
+            publisher = client.create_publisher(ProxyMesh, "/proxy/mesh", LATCHED)
+            usable = trimesh.creation.box((60, 60, 1)).apply_translation([0, 0, 0.5])
+            huge = trimesh.creation.box((1500, 1500, 1))  # ~4.5 M points at 1 m: over the limit
+
+            def arrived(held):  # a goal sent before the message arrives meets the state before it
+                deadline = time.monotonic() + 20.0
+                while not held() and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                assert held()
+
+            for unusable, words in ((ProxyMesh(), "whole triangles"),
+                                    (fill_mesh(ProxyMesh(), huge), "over the limit")):
+                publisher.publish(fill_mesh(ProxyMesh(), usable))  # held, then replaced
+                arrived(lambda: planner.planning_context is not None)
+                publisher.publish(unusable)
+                arrived(lambda: planner.proxy_refused is not None)
+                started = time.monotonic()
+                result, _, _ = send(action, goal("oblique"))
+                assert result.error_code == PlanAcquisition.Result.NO_PROXY, result.message
+                assert words in result.message and time.monotonic() - started < 10.0
+                assert spinner.is_alive()
+            publisher.publish(fill_mesh(ProxyMesh(), usable))
+            arrived(lambda: planner.planning_context is not None)
+            result, _, _ = send(action, goal("oblique", flight_altitude=30.0))
+            assert result.error_code == PlanAcquisition.Result.OK, result.message
+        finally:
+            executor.shutdown()
+            planner.destroy_node()
+            client.destroy_node()
+            rclpy.shutdown(context=context)

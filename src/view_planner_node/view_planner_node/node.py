@@ -52,7 +52,7 @@ from recon_core.planning import PlanningContext, PlanRequest, Progress, plan_acq
 from recon_core.planning.constraints import FlightConstraints, polygon_from_flat
 from recon_core.planning.oblique import ObliqueGridConfig
 from recon_core.planning.parameters import parse_parameters_text
-from recon_core.planning.pipeline import PLANNERS, score_views
+from recon_core.planning.pipeline import PLANNERS, score_views, validate_request
 from recon_core.planning.tour import TourConfig
 from recon_core.prediction.inflight_images import InflightImages
 from recon_core.prediction.predictors import (
@@ -136,7 +136,10 @@ class ViewPlannerNode(Node):
         self.tour = TourConfig(time_limit_s=p("tour_time_limit_s", 0.8).value)
         self.geofence = polygon_from_flat(p("geofence", [0.0]).value)
         self.proxy_wait_s = p("proxy_wait_s", 60.0).value
-        self.predictor_options = options_from_parameters(lambda name, default: p(name, default).value)
+        try:
+            self.predictor_options = options_from_parameters(lambda name, default: p(name, default).value)
+        except ValueError as error:
+            raise SystemExit(f"view_planner: {error}") from None
         self.loaded_predictors = {}  # shared by every context: the weights are read once
         self.preflight, self.preflight_watcher = None, None
         preflight_dir = p("preflight_dir", "").value
@@ -154,6 +157,8 @@ class ViewPlannerNode(Node):
 
         self.group = ReentrantCallbackGroup()
         self.planning_context: PlanningContext | None = None
+        self.proxy_refused: str | None = None
+        """Why the last /proxy/mesh was refused (None: it was used, or none came yet)."""
         self.planning_lock = threading.Lock()
         self.proxy_arriving = threading.Event()
         """Set while a received /proxy/mesh is being turned into a planning context."""
@@ -209,22 +214,26 @@ class ViewPlannerNode(Node):
         self._refresh_preflight()
         try:
             mesh = mesh_from_msg(msg)
-        except ValueError as error:
-            self.get_logger().error(f"ignoring /proxy/mesh: {error}")
+            samples = sample_surface(mesh, self.sample_spacing, seed=self.sample_seed)
+        except ValueError as error:  # empty, malformed, or too large to sample
+            # The scene changed and its new proxy is unusable: planning on the previous one
+            # would fly a stale world, so goals are refused until a usable proxy arrives.
+            with self.planning_lock:
+                self.planning_context, self.proxy_refused = None, str(error)
+            self.get_logger().error(f"refusing /proxy/mesh: {error}; goals get NO_PROXY until "
+                                    "a usable proxy arrives")
             self.proxy_arriving.clear()
             return
-        samples = sample_surface(mesh, self.sample_spacing, seed=self.sample_seed) \
-            if len(mesh.faces) else None
         context = PlanningContext(mesh, samples, **self._prediction())
         with self.planning_lock:
             pending, self.pending_samples = self.pending_samples, None
             if pending is not None:
                 context = PlanningContext(mesh, pending, context.safety, **self._prediction())
-            self.planning_context = context
+            self.planning_context, self.proxy_refused = context, None
         self.proxy_arriving.clear()
         self.get_logger().info(f"proxy received: {len(mesh.faces)} faces, " + (
             f"{len(pending)} sample points from /proxy/samples" if pending is not None else
-            f"{len(samples) if samples else 0} sample points drawn"))
+            f"{len(samples)} sample points drawn"))
 
     def _on_samples(self, msg: SamplePoints):
         positions, normals = read_flat(msg.positions, 3), read_flat(msg.normals, 3)
@@ -263,12 +272,14 @@ class ViewPlannerNode(Node):
         goal is not canceled: the graph may have just started, or the builder be at work."""
         deadline = time.monotonic() + self.proxy_wait_s
         while (self.planning_context is None or self.proxy_arriving.is_set()) \
-                and time.monotonic() < deadline and not canceled():
+                and self.proxy_refused is None and time.monotonic() < deadline and not canceled():
             time.sleep(0.1)
         with self.planning_lock:
-            context = self.planning_context
+            context, refused = self.planning_context, self.proxy_refused
         if context is None:
-            raise PlanningError(PlanningErrorCode.NO_PROXY, "no proxy received on /proxy/mesh")
+            raise PlanningError(PlanningErrorCode.NO_PROXY,
+                                f"the last /proxy/mesh was refused: {refused}" if refused
+                                else "no proxy received on /proxy/mesh")
         return context
 
     def request_from_goal(self, goal) -> PlanRequest:
@@ -327,8 +338,9 @@ class ViewPlannerNode(Node):
             return goal_handle.is_cancel_requested or self.goals.stopping.is_set()
 
         try:
-            context = self._wait_for_context(canceled)
             request = self.request_from_goal(goal_handle.request)
+            validate_request(request)  # a bad goal is answered at once, not after the proxy wait
+            context = self._wait_for_context(canceled)
             plan = plan_acquisition(context, request, Progress(report, canceled))
             self._remember(plan.views, request)
         except Exception as error:  # answer the goal whatever went wrong inside

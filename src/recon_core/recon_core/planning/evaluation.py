@@ -18,8 +18,9 @@ Not cached: the learned network's per-(point, view) features and view-MLP output
 they are 9-10 % of its time per point (1,024 points x 30 views on the 2-core AMD EPYC machine:
 features 9 ms and MLP 13 ms of 236 ms in bf16, 10 and 53 of 644 in fp32; README,
 "Benchmarks"), so a cache could make an edit at most 1.1x faster, at 512 bytes per pair in
-bf16 (0.34 GB for the 300 m Den Haag block's 21,849 points at 30 views each). The two attention encoders, which see
-every view of a point, are the rest and change with any edit of its views.
+bf16 (0.34 GB for the 300 m Den Haag block's 21,849 points at 30 views each). The two
+attention encoders, which see every view of a point, are the rest and change with any edit
+of its views.
 """
 
 from __future__ import annotations

@@ -37,7 +37,11 @@ def parse_assignments(assignments: list[str]) -> dict[str, object]:
         name, sep, text = item.partition("=")
         if not sep or not name.strip():
             raise ValueError(f"planner parameter {item!r} is not name=value")
-        values[name.strip()] = yaml.safe_load(text) if text.strip() else ""
+        try:
+            values[name.strip()] = yaml.safe_load(text) if text.strip() else ""
+        except yaml.YAMLError as error:
+            raise ValueError(f"planner parameter {item!r}: the value is not valid YAML "
+                             f"({' '.join(str(error).split())})") from None
     return values
 
 

@@ -262,7 +262,10 @@ def _check_safety(safety: SafetyChecker, positions: np.ndarray, constraints: Fli
     return SafetyReport.concatenate(reports)
 
 
-def _validate(request: PlanRequest, context: PlanningContext) -> None:
+def validate_request(request: PlanRequest):
+    """Everything about a request that needs no proxy (names, constraints, a re-plan's
+    fields, the planner's parameters), so that a caller can refuse a bad goal before it waits
+    for one; PlanningError on the first fault. Returns the planner's configuration."""
     if request.planner not in PLANNERS:
         raise PlanningError(PlanningErrorCode.UNKNOWN_PLANNER,
                             f"unknown planner {request.planner!r}; available: {sorted(PLANNERS)}")
@@ -270,8 +273,6 @@ def _validate(request: PlanRequest, context: PlanningContext) -> None:
         raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
                             f"unknown predictor {request.predictor!r}; available: "
                             f"{sorted(PREDICTORS)}")
-    if len(context.mesh.faces) == 0:
-        raise PlanningError(PlanningErrorCode.NO_PROXY, "the proxy is empty (no faces)")
     constraints = request.constraints
     if not constraints.min_altitude < constraints.max_altitude:
         raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
@@ -298,6 +299,10 @@ def _validate(request: PlanRequest, context: PlanningContext) -> None:
             raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
                                 f"the {flown_count(request)} photos taken use the whole budget of "
                                 f"{constraints.max_images} images")
+    try:
+        return planner_config(request)
+    except ValueError as error:
+        raise PlanningError(PlanningErrorCode.INVALID_REQUEST, str(error)) from None
 
 
 def _validate_home(request: PlanRequest, context: PlanningContext) -> None:
@@ -485,12 +490,10 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
     """Run the requested planner and make its proposal flyable."""
     started = time.perf_counter()
     progress = progress or Progress()
-    _validate(request, context)
+    config = validate_request(request)
+    if len(context.mesh.faces) == 0:
+        raise PlanningError(PlanningErrorCode.NO_PROXY, "the proxy is empty (no faces)")
     entry = PLANNERS[request.planner]
-    try:
-        config = planner_config(request)
-    except ValueError as error:
-        raise PlanningError(PlanningErrorCode.INVALID_REQUEST, str(error)) from None
     request = with_takeoff_home(request, context)
     _validate_home(request, context)
     constraints = request.constraints
@@ -544,7 +547,12 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
                             f"the plan needs {len(ordered)} images with the {climbs} climbs "
                             f"over buildings, over max_images {constraints.max_images}"
                             + (f" less the {flown_count(request)} taken" if request.flown else ""))
-    values = score_views(context, request, ordered, progress)
+    values, triangulated = _scored(context, request, ordered, progress)
+    if triangulated == 0:
+        raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
+                            f"the plan's {len(ordered)} images see no sample point from two views, "
+                            "so nothing of the scene would be reconstructed"
+                            + (f" (max_images {constraints.max_images})" if constraints.max_images else ""))
     result = PlanResult(ordered, path, length, flight_time, len(proposal),
                         int(len(proposal) - report.ok.sum()) + unreachable,
                         time.perf_counter() - started, climbs, values, progress.points_scored)
@@ -557,12 +565,19 @@ def score_views(context: PlanningContext, request: PlanRequest, views: ViewSet,
                 progress: Progress) -> np.ndarray | None:
     """Predicted reconstructability of every sample point for a plan (with the views already
     flown); None without samples."""
+    return _scored(context, request, views, progress)[0]
+
+
+def _scored(context: PlanningContext, request: PlanRequest, views: ViewSet,
+            progress: Progress) -> tuple[np.ndarray | None, int | None]:
+    """:func:`score_views`, and how many sample points two or more of the views see (the
+    least a point needs to be triangulated); (None, None) without samples."""
     if context.samples is None or len(context.samples) == 0:
-        return None
+        return None, None
     progress.check_canceled()
     evaluator = context.evaluator(request.predictor, request.camera, progress.check_canceled)
     try:
         evaluator.add(poses_of(request.flown) + poses_of(views))
     except PredictionError as error:
         raise PlanningError(PlanningErrorCode.PREDICTOR_FAILED, error.message) from None
-    return evaluator.values.copy()
+    return evaluator.values.copy(), int(np.count_nonzero(evaluator.views_per_point() >= 2))

@@ -56,6 +56,23 @@ class PredictorOptions:
     """Weights file of `learned_images`; empty = the shipped model
     (recon_core/prediction/models/learned_images.pt)."""
 
+    def __post_init__(self):
+        """Refused where they are set (a node's parameters, the CLI's flags), not later by
+        every request."""
+        if self.target not in SERVED_TARGETS:
+            raise ValueError(f"target must be one of {SERVED_TARGETS}, got {self.target!r}")
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
+        if not (isinstance(self.batch_size, int) and self.batch_size >= 1):
+            raise ValueError(f"batch_size must be an integer >= 1, got {self.batch_size!r}")
+        if not (isinstance(self.threads, int) and self.threads >= 0):
+            raise ValueError(f"threads must be an integer >= 0 (0 = torch's default), got "
+                             f"{self.threads!r}")
+
+
+SERVED_TARGETS = ("completeness", "accuracy")
+"""The spatial network's outputs (prediction.learned.TARGETS, which imports torch)."""
+
 
 PREDICTOR_OPTION_PARAMETERS = {
     "batch_size": "points per inference batch",
@@ -138,12 +155,6 @@ class LearnedPredictor:
         from recon_core.prediction import learned
 
         options = options or PredictorOptions()
-        if options.target not in learned.TARGETS:
-            raise PredictionError(PredictionErrorCode.INVALID_REQUEST,
-                                  f"target must be one of {learned.TARGETS}, got {options.target!r}")
-        if options.batch_size < 1:
-            raise PredictionError(PredictionErrorCode.INVALID_REQUEST,
-                                  f"batch_size must be >= 1, got {options.batch_size}")
         self.device = learned.resolve_device(options.device)
         try:
             model = learned.load_weights(Path(options.weights or SHIPPED_WEIGHTS),
@@ -354,6 +365,8 @@ class PredictionEngine:
         self.caster = None
         self.samples = None
         self.preflight = None
+        self.proxy_refused: str | None = None
+        """Why the last proxy offered was unusable (None: it was used, or none came yet)."""
         if mesh is not None:
             self.set_proxy(mesh, samples)
 
@@ -361,6 +374,13 @@ class PredictionEngine:
         self.caster = RayCaster(mesh)
         self.mesh = mesh
         self.samples = samples
+        self.proxy_refused = None
+
+    def refuse_proxy(self, reason: str) -> None:
+        """Drop the proxy held: a newer one came and was unusable, so answering on the old
+        one would predict for a stale scene. Requests get NO_PROXY with ``reason``."""
+        self.mesh = self.caster = self.samples = None
+        self.proxy_refused = reason
 
     def set_preflight(self, preflight) -> None:
         """Pre-flight images (image_branch.PreflightImages) for `learned_images`, or None."""
@@ -390,6 +410,8 @@ class PredictionEngine:
         model = self.predictor(predictor)
         if self.caster is None:
             raise PredictionError(PredictionErrorCode.NO_PROXY,
+                                  f"the last proxy was refused: {self.proxy_refused}"
+                                  if self.proxy_refused else
                                   "no proxy loaded yet (waiting for /proxy/mesh or proxy_path)")
         if points is None:
             if self.samples is None or len(self.samples) == 0:

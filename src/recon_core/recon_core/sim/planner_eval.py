@@ -217,7 +217,10 @@ def run_one(out: Path, config: PlannerEvalConfig, scene, proxy: trimesh.Trimesh,
         (directory / "plan.json").write_text(json.dumps(plan_stats, indent=1))
         save_views(directory / "recorded.json", recorded_poses(flown, scene.name, name, config.sim),
                    kind="recorded", pose_noise=config.sim.pose_noise)
-        save_views(directory / "views.json", flown, kind="true", planner=planner, predictor=predictor)
+        # views.json marks the run as planned, so it is written whole, last.
+        partial_views = directory / "views.partial.json"
+        save_views(partial_views, flown, kind="true", planner=planner, predictor=predictor)
+        partial_views.replace(directory / "views.json")
     plan_stats = json.loads((directory / "plan.json").read_text())
     score = score_flight(directory, scene, truth_samples, config.sim, config.threshold)
     result = {"planner": planner, "predictor": predictor, "images": score.pop("images"),
@@ -318,11 +321,14 @@ def evaluate_planners(config: PlannerEvalConfig, out: Path) -> dict:
             runs.append(run_one(out, config, scene, proxy, truth_samples, planner, predictor))
     report = {"scene": config.scene.name, "proxy": config.proxy, "threshold_m": config.threshold,
               "runs": runs}
+    _error_maps(out, scene, truth_samples, runs, config.threshold)
+    # Each written whole, eval.json last: a report beside it is never older than it.
+    partial = out / "report.partial.md"
+    partial.write_text(report_markdown(report), encoding="utf-8")
+    partial.replace(out / "report.md")
     partial = out / "eval.partial.json"
     partial.write_text(json.dumps(report, indent=1))
-    partial.rename(out / "eval.json")
-    _error_maps(out, scene, truth_samples, runs, config.threshold)
-    (out / "report.md").write_text(report_markdown(report), encoding="utf-8")
+    partial.replace(out / "eval.json")
     return report
 
 
