@@ -1,6 +1,7 @@
 """view_planner in-process: every optimising planner through ~/plan, with feedback per
 iteration, planner parameters from the goal, clear error codes and a prompt cancel."""
 
+import contextlib
 import random
 import threading
 import time
@@ -21,44 +22,53 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
-@pytest.fixture(scope="module")
-def graph():
-    # Its own DDS domain, on this machine only; restored afterwards, so the node processes of
-    # later tests do not inherit them.
+@contextlib.contextmanager
+def running_planner(*parameters: str):
+    """view_planner and a client node spinning in this process, with ``name:=value``
+    parameters, on a DDS domain of their own on this machine only (restored afterwards, so
+    the node processes of later tests do not inherit it) and their own rclpy context (so
+    that a context other tests hold does not clash with it). Yields (planner, client, action
+    client of ~/plan)."""
     with pytest.MonkeyPatch.context() as environment:
         environment.setenv("ROS_DOMAIN_ID", str(random.randint(100, 200)))
         environment.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-        yield from _graph()
+        context = rclpy.Context()
+        rclpy.init(args=["--ros-args", "-p", "tour_time_limit_s:=0.2",
+                         *[a for name in parameters for a in ("-p", name)]], context=context)
+        planner = ViewPlannerNode(context=context)
+        client = rclpy.create_node("view_planner_test_client", context=context)
+        executor = MultiThreadedExecutor(num_threads=4, context=context)
+        executor.add_node(planner)
+        executor.add_node(client)
+        threading.Thread(target=executor.spin, daemon=True).start()
+        try:
+            action = ActionClient(client, PlanAcquisition, "/view_planner/plan")
+            assert action.wait_for_server(timeout_sec=10.0)
+            yield planner, client, action
+        finally:
+            executor.shutdown()
+            planner.destroy_node()
+            client.destroy_node()
+            rclpy.shutdown(context=context)
 
 
-def _graph():
-    # Its own rclpy context, so that a context other tests hold does not clash with it.
-    context = rclpy.Context()
-    rclpy.init(args=["--ros-args", "-p", "sample_spacing:=5.0", "-p", "tour_time_limit_s:=0.2"],
-               context=context)
-    planner = ViewPlannerNode(context=context)
-    client = rclpy.create_node("view_planner_test_client", context=context)
-    executor = MultiThreadedExecutor(num_threads=4, context=context)
-    executor.add_node(planner)
-    executor.add_node(client)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
-    mesh = trimesh.util.concatenate([
-        trimesh.creation.box((80, 80, 1)).apply_translation([0, 0, 0.5]),
-        trimesh.creation.box((14, 14, 24)).apply_translation([-12, 0, 13])])
-    publisher = client.create_publisher(ProxyMesh, "/proxy/mesh", LATCHED)
-    publisher.publish(fill_mesh(ProxyMesh(), mesh))
-    deadline = time.monotonic() + 20.0
-    while planner.planning_context is None and time.monotonic() < deadline:
+def wait_until(held, timeout_s: float = 20.0):
+    deadline = time.monotonic() + timeout_s
+    while not held() and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert planner.planning_context is not None, "no proxy reached the planner"
-    action = ActionClient(client, PlanAcquisition, "/view_planner/plan")
-    assert action.wait_for_server(timeout_sec=10.0)
-    yield action
-    executor.shutdown()
-    planner.destroy_node()
-    client.destroy_node()
-    rclpy.shutdown(context=context)
+    assert held()
+
+
+@pytest.fixture(scope="module")
+def graph():
+    with running_planner("sample_spacing:=5.0") as (planner, client, action):
+        mesh = trimesh.util.concatenate([
+            trimesh.creation.box((80, 80, 1)).apply_translation([0, 0, 0.5]),
+            trimesh.creation.box((14, 14, 24)).apply_translation([-12, 0, 13])])
+        publisher = client.create_publisher(ProxyMesh, "/proxy/mesh", LATCHED)
+        publisher.publish(fill_mesh(ProxyMesh(), mesh))
+        wait_until(lambda: planner.planning_context is not None)  # the proxy reached the planner
+        yield action
 
 
 def send(action, goal, cancel_after_s=None, timeout_s=120.0):
@@ -131,55 +141,28 @@ def test_unusable_proxies_are_refused_and_the_node_stays_up():
     """Before any proxy a bad goal is answered at once (not after proxy_wait_s). An empty
     proxy, and one too large to sample, replace the usable one the planner held: goals get
     NO_PROXY with the reason (planning on the old proxy would fly a stale scene), and the node
-    stays up; a usable proxy afterwards plans again."""
-    with pytest.MonkeyPatch.context() as environment:
-        environment.setenv("ROS_DOMAIN_ID", str(random.randint(100, 200)))
-        environment.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-        context = rclpy.Context()
-        rclpy.init(args=["--ros-args", "-p", "sample_spacing:=1.0", "-p", "proxy_wait_s:=30.0",
-                         "-p", "tour_time_limit_s:=0.2"], context=context)
-        planner = ViewPlannerNode(context=context)
-        client = rclpy.create_node("view_planner_refusal_client", context=context)
-        executor = MultiThreadedExecutor(num_threads=4, context=context)
-        executor.add_node(planner)
-        executor.add_node(client)
-        spinner = threading.Thread(target=executor.spin, daemon=True)
-        spinner.start()
-        try:
-            action = ActionClient(client, PlanAcquisition, "/view_planner/plan")
-            assert action.wait_for_server(timeout_sec=10.0)
+    stays up; a usable proxy afterwards plans again. A goal sent before a message arrives
+    meets the state before it, so each waits for the planner to take the proxy in."""
+    with running_planner("sample_spacing:=1.0", "proxy_wait_s:=30.0") as (planner, client, action):
+        started = time.monotonic()
+        result, _, _ = send(action, PlanAcquisition.Goal(planner="nope"))
+        assert result.error_code == PlanAcquisition.Result.UNKNOWN_PLANNER
+        assert time.monotonic() - started < 10.0  # not the 30 s proxy wait
+
+        publisher = client.create_publisher(ProxyMesh, "/proxy/mesh", LATCHED)
+        usable = trimesh.creation.box((60, 60, 1)).apply_translation([0, 0, 0.5])
+        huge = trimesh.creation.box((1500, 1500, 1))  # ~4.5 M points at 1 m: over the limit
+        for unusable, words in ((ProxyMesh(), "whole triangles"),
+                                (fill_mesh(ProxyMesh(), huge), "over the limit")):
+            publisher.publish(fill_mesh(ProxyMesh(), usable))  # held, then replaced
+            wait_until(lambda: planner.planning_context is not None)
+            publisher.publish(unusable)
+            wait_until(lambda: planner.proxy_refused is not None)
             started = time.monotonic()
-            result, _, _ = send(action, PlanAcquisition.Goal(planner="nope"))
-            assert result.error_code == PlanAcquisition.Result.UNKNOWN_PLANNER
-            assert time.monotonic() - started < 10.0  # not the 30 s proxy wait
-
-            publisher = client.create_publisher(ProxyMesh, "/proxy/mesh", LATCHED)
-            usable = trimesh.creation.box((60, 60, 1)).apply_translation([0, 0, 0.5])
-            huge = trimesh.creation.box((1500, 1500, 1))  # ~4.5 M points at 1 m: over the limit
-
-            def arrived(held):  # a goal sent before the message arrives meets the state before it
-                deadline = time.monotonic() + 20.0
-                while not held() and time.monotonic() < deadline:
-                    time.sleep(0.05)
-                assert held()
-
-            for unusable, words in ((ProxyMesh(), "whole triangles"),
-                                    (fill_mesh(ProxyMesh(), huge), "over the limit")):
-                publisher.publish(fill_mesh(ProxyMesh(), usable))  # held, then replaced
-                arrived(lambda: planner.planning_context is not None)
-                publisher.publish(unusable)
-                arrived(lambda: planner.proxy_refused is not None)
-                started = time.monotonic()
-                result, _, _ = send(action, goal("oblique"))
-                assert result.error_code == PlanAcquisition.Result.NO_PROXY, result.message
-                assert words in result.message and time.monotonic() - started < 10.0
-                assert spinner.is_alive()
-            publisher.publish(fill_mesh(ProxyMesh(), usable))
-            arrived(lambda: planner.planning_context is not None)
-            result, _, _ = send(action, goal("oblique", flight_altitude=30.0))
-            assert result.error_code == PlanAcquisition.Result.OK, result.message
-        finally:
-            executor.shutdown()
-            planner.destroy_node()
-            client.destroy_node()
-            rclpy.shutdown(context=context)
+            result, _, _ = send(action, goal("oblique"))
+            assert result.error_code == PlanAcquisition.Result.NO_PROXY, result.message
+            assert words in result.message and time.monotonic() - started < 10.0
+        publisher.publish(fill_mesh(ProxyMesh(), usable))
+        wait_until(lambda: planner.planning_context is not None)
+        result, _, _ = send(action, goal("oblique", flight_altitude=30.0))
+        assert result.error_code == PlanAcquisition.Result.OK, result.message
