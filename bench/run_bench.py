@@ -30,6 +30,7 @@ from recon_core.geometry.camera import CameraModel
 from recon_core.geometry.meshes import load_scene
 from recon_core.geometry.sampling import sample_surface
 from recon_core.geometry.visibility import RayCaster, VisibilityConfig, candidate_pairs, compute_visibility
+from recon_core.machine import cpu_model
 from recon_core.planning import PlanningContext, PlanRequest, plan_acquisition
 from recon_core.planning.oblique import ObliqueGridConfig
 from recon_core.prediction.heuristics import smith_reconstructability
@@ -38,15 +39,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def machine() -> dict:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+    return {"cpu": cpu_model(), "cores": os.cpu_count(), "python": platform.python_version(),
             "numpy": np.__version__, "platform": platform.platform(),
             "load_average_at_start": os.getloadavg()}
 

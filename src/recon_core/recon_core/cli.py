@@ -339,6 +339,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"trained {record['epochs']} epochs in {record['seconds'] / 60:.1f} min "
           f"({record['epochs_per_hour']:.0f} epochs/hour); validation Spearman "
           + ", ".join(f"{k} {v['val_spearman']:.3f}" for k, v in record["phases"].items())
+          + f" (phase 2's accuracy output {record['phases']['phase2']['val_accuracy_spearman']:.3f})"
           + f" -> {out / WEIGHTS}, {out / MODEL_CARD}")
     return 0
 

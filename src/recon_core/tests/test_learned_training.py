@@ -94,6 +94,23 @@ def test_training_writes_weights_card_log_and_curves_and_learns(trained):
     assert record["manifest_sha256"] in (run / MODEL_CARD).read_text()
 
 
+def test_phase_two_keeps_the_epoch_best_for_both_outputs_it_ships(trained):
+    """Phase 2 fine-tunes the network the accuracy output shares: the epoch kept is the best
+    mean of both outputs' validation Spearman, and the record gives both of that epoch."""
+    import csv
+
+    _, run, _, record = trained
+    with open(run / LOG_CSV, newline="") as handle:
+        rows = [r for r in csv.DictReader(handle) if r["phase"] == "phase2"]
+    means = [(float(r["val_spearman"]) + float(r["val_accuracy_spearman"])) / 2 for r in rows]
+    kept = record["phases"]["phase2"]
+    assert kept["best_epoch"] == int(np.argmax(means)) + 1
+    row = rows[kept["best_epoch"] - 1]
+    assert kept["val_spearman"] == pytest.approx(float(row["val_spearman"]))
+    assert kept["val_accuracy_spearman"] == pytest.approx(float(row["val_accuracy_spearman"]))
+    assert np.isfinite(kept["val_accuracy_spearman"])
+
+
 def test_fewer_views_keeps_a_random_half_and_one_view_of_every_seen_point():
     import torch
 

@@ -373,13 +373,29 @@ def test_an_unfinished_dataset_of_another_format_is_not_finished_either(tmp_path
 def test_the_image_branch_trains_on_the_dataset_and_fills_the_eval_column(tiny, tmp_path):
     from recon_core.learning.config import PRESETS as TRAIN_PRESETS
     from recon_core.learning.evaluate import evaluate_predictor
-    from recon_core.learning.train_images import MODEL_CARD, WEIGHTS, train_images
+    from recon_core.learning.train_images import (
+        CHECKPOINT,
+        CURVES_PNG,
+        LOG_CSV,
+        MODEL_CARD,
+        WEIGHTS,
+        train_images,
+    )
 
     out, _, _ = tiny
     run = tmp_path / "run"
     config = dataclasses.replace(TRAIN_PRESETS["images_tiny"](), dataset=str(out), out=str(run))
     record = train_images(config, command="test")
     assert (run / WEIGHTS).is_file() and record["manifest_sha256"] in (run / MODEL_CARD).read_text()
+    for name in (CHECKPOINT, LOG_CSV, CURVES_PNG):
+        assert (run / name).is_file(), name
+    assert len((run / LOG_CSV).read_text().splitlines()) == 1 + config.epochs
+    # One more epoch in the same folder continues from the checkpoint instead of starting over.
+    longer = train_images(dataclasses.replace(config, epochs=config.epochs + 1), command="test")
+    earlier, now = json.loads(record["history"]), json.loads(longer["history"])
+    assert len(now) == config.epochs + 1 and now[:config.epochs] == earlier
+    with pytest.raises(ValueError, match="another configuration"):
+        train_images(dataclasses.replace(config, learning_rate=2 * config.learning_rate), command="test")
     assert record["feature_network"]["steps"] == config.pretrain_steps
     assert record["train_points"] > 0 and np.isfinite(record["val_spearman_learned_images"])
     result = evaluate_predictor(out, split="all", image_weights=run / WEIGHTS)

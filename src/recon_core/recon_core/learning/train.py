@@ -16,7 +16,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import platform
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ from tqdm import tqdm
 
 from recon_core.learning.config import TrainConfig, config_from_dict
 from recon_core.learning.tables import PointTable, build_table, manifest_hash, read_manifest
+from recon_core.machine import describe_machine
 from recon_core.metrics import spearman
 from recon_core.prediction.features import FEATURE_VERSION, TANGENT_FEATURES
 from recon_core.prediction.learned import (
@@ -199,6 +199,15 @@ def validation_scores(outputs: np.ndarray, table: PointTable, phase: Phase) -> d
             "val_visible_count_spearman": float(np.nanmean(visible)) if visible else float("nan")}
 
 
+def selection_score(scores: dict) -> float:
+    """What an epoch is kept by: its phase's validation Spearman, and in phase 2 the mean of
+    the completeness and the accuracy output's (both ship from the epoch kept; the accuracy
+    alone would go unvalidated through the 18 epochs that fine-tune the shared network)."""
+    both = [scores["val_spearman"], scores["val_accuracy_spearman"]]
+    finite = [value for value in both if np.isfinite(value)]
+    return float(np.mean(finite)) if finite else float("nan")
+
+
 def _loss(outputs: torch.Tensor, targets: torch.Tensor, phase: Phase,
           accuracy_points: torch.Tensor, completeness_loss: str) -> torch.Tensor:
     """L1 of the accuracy; in phase 2 plus the completeness loss (``completeness_loss``:
@@ -362,6 +371,9 @@ def train(config: TrainConfig, resume: bool = True, command: str = "") -> dict:
             val_loss = float(_loss(torch.from_numpy(outputs[val_points]), val_targets[val_points],
                                    phase, val_accuracy_points[val_points], config.completeness_loss))
             scores = validation_scores(outputs, val_table, phase)
+            # Phase 2 trains the accuracy output on, and the epoch kept ships both outputs.
+            scores["val_accuracy_spearman"] = scores["val_spearman"] if phase.target == "accuracy" \
+                else validation_scores(outputs, val_table, _phases(config)[0])["val_spearman"]
             scores["val_rises_with_fewer_views"] = rises_with_fewer_views(
                 net, val_table, outputs, val_points.numpy(), device, bf16, config.seed) \
                 if phase.target == "completeness" else float("nan")
@@ -370,21 +382,25 @@ def train(config: TrainConfig, resume: bool = True, command: str = "") -> dict:
                    "epoch_seconds": time.perf_counter() - epoch_started,
                    "train_points_per_s": seen / max(train_seconds, 1e-9)}
             state["history"].append(row)
-            score = scores["val_spearman"]
+            score = selection_score(scores)
             if np.isfinite(score) and score > state["best_score"] or state["best_model"] is None:
                 state["best_score"] = float(score) if np.isfinite(score) else -np.inf
                 state["best_model"] = {k: v.detach().clone() for k, v in net.state_dict().items()}
                 state["best_epoch"] = epoch + 1
+                state["best_scores"] = {"val_spearman": scores["val_spearman"],
+                                        "val_accuracy_spearman": scores["val_accuracy_spearman"]}
             state.update(epoch=epoch + 1, model=net.state_dict(),
                          optimizer=optimizer.state_dict(),
                          elapsed_s=time.perf_counter() - started)
             _save_checkpoint(out, state)
             write_log(out, state["history"])
             tqdm.write(f"{phase.name} epoch {epoch + 1}: train {row['train_loss']:.4f}, "
-                       f"validation {val_loss:.4f}, Spearman {score:.3f}")
+                       f"validation {val_loss:.4f}, Spearman {scores['val_spearman']:.3f}"
+                       + ("" if phase.target == "accuracy" else
+                          f" (accuracy output {scores['val_accuracy_spearman']:.3f})"))
         net.load_state_dict(state["best_model"])  # the phase's best epoch goes on
         state.setdefault("phase_results", {})[phase.name] = {
-            "best_epoch": state.get("best_epoch", 0), "val_spearman": state["best_score"]}
+            "best_epoch": state.get("best_epoch", 0), **state.get("best_scores", {})}
         state.update(phase=phase_index + 1, epoch=0, optimizer=None, best_score=-np.inf,
                      best_model=None, model=net.state_dict())
         _save_checkpoint(out, state)
@@ -401,8 +417,7 @@ def train(config: TrainConfig, resume: bool = True, command: str = "") -> dict:
         "phases": state.get("phase_results", {}),
         "epochs": epochs, "seconds": elapsed, "epochs_per_hour": epochs / max(elapsed, 1e-9) * 3600,
         "precision": "bf16" if bf16 else "fp32", "device": device,
-        "threads": torch.get_num_threads(), "machine": f"{platform.node()} {platform.processor()}"
-                                                        f" ({platform.machine()})",
+        "threads": torch.get_num_threads(), "machine": describe_machine(),
         "torch": str(torch.__version__), "command": command,
         "config": json.dumps(dataclasses.asdict(config)),
     }
@@ -413,7 +428,8 @@ def train(config: TrainConfig, resume: bool = True, command: str = "") -> dict:
 
 def write_model_card(path: Path, record: dict, history: list[dict]) -> None:
     config = config_from_dict(json.loads(record["config"]))
-    phases = "\n".join(f"| {name} | {r['best_epoch']} | {r['val_spearman']:.3f} |"
+    phases = "\n".join(f"| {name} | {r['best_epoch']} | {r['val_spearman']:.3f} | "
+                       f"{r.get('val_accuracy_spearman', float('nan')):.3f} |"
                        for name, r in record["phases"].items())
     last = {row["phase"]: row for row in history}
     baselines = "\n".join(f"| {name} | {row['val_visible_count_spearman']:.3f} |"
@@ -440,10 +456,12 @@ Weights: `{WEIGHTS}` (torch.load(weights_only=True)), feature version {record['f
 | time | {timing} |
 | machine | {machine} |
 
-Validation Spearman of the selected epoch, per phase (phase 1: accuracy, phase 2: completeness):
+Validation Spearman of the epoch kept, per phase: of the phase's output (phase 1: accuracy,
+phase 2: completeness) and of the accuracy output. Phase 2 keeps the epoch with the best
+mean of the two, so the shipped accuracy output is the phase-2 one:
 
-| phase | epoch | learned |
-|---|---|---|
+| phase | epoch | learned, the phase's output | learned, accuracy output |
+|---|---|---|---|
 {phases}
 
 The visible-view count on the same validation files:

@@ -20,10 +20,10 @@ serves ``learned_images``.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import hashlib
 import json
-import platform
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +37,7 @@ from tqdm import tqdm
 from recon_core.geometry.views_io import load_views
 from recon_core.geometry.visibility import Visibility
 from recon_core.learning.tables import manifest_hash, read_manifest, read_sample_file
+from recon_core.machine import describe_machine
 from recon_core.metrics import spearman
 from recon_core.prediction import image_branch as ib
 from recon_core.prediction.learned import load_weights, resolve_device
@@ -44,6 +45,10 @@ from recon_core.prediction.models import SHIPPED_WEIGHTS
 
 WEIGHTS = "learned_images.pt"
 MODEL_CARD = "learned_images.md"
+CHECKPOINT = "image_checkpoint.pt"
+"""Stage 2's state after its last epoch, to resume from."""
+LOG_CSV = "image_log.csv"
+CURVES_PNG = "image_curves.png"
 
 
 @dataclass
@@ -490,13 +495,30 @@ def train_images(config: ImageTrainConfig, command: str = "") -> dict:
     branch.token_std.copy_(torch.from_numpy(sample_tokens.std(0)).clamp_min(1e-6))
     optimizer = torch.optim.AdamW(branch.parameters(), lr=config.learning_rate,
                                   weight_decay=config.weight_decay)
-    history, best = [], (-np.inf, None, 0)
+    history, best, first_epoch, earlier_s = [], (-np.inf, None, 0), 0, 0.0
+    identity = _resumable_part(config, _table_key(config, splits.train, spatial_path, features,
+                                                  config.seed))
+    checkpoint = out / CHECKPOINT
+    if checkpoint.is_file():
+        stored = torch.load(checkpoint, map_location=device, weights_only=True)
+        if stored["identity"] != identity:
+            raise ValueError(f"{checkpoint} belongs to another configuration, spatial network or "
+                             "dataset; use another out, or delete it to start stage 2 over")
+        branch.load_state_dict(stored["branch"])
+        optimizer.load_state_dict(stored["optimizer"])
+        history, first_epoch = list(stored["history"]), stored["epoch"]
+        best = (stored["best_score"], stored["best_state"], stored["best_epoch"])
+        earlier_s = stored["stage2_seconds"]
+        started -= earlier_s  # the record's time counts the epochs of the earlier runs too
+        tqdm.write(f"image branch: resuming after epoch {first_epoch} ({checkpoint})")
+    stage2_started = time.perf_counter() - earlier_s
     baseline = _file_spearman(val_table.spatial_logits.numpy(), val_table)
-    for epoch in range(config.epochs):
+    for epoch in range(first_epoch, config.epochs):
         rng = np.random.default_rng([config.seed, epoch])
         branch.train()
         total, seen, epoch_started = 0.0, 0, time.perf_counter()
         order = rng.permutation(len(train_table.targets))
+        torch.manual_seed(int(rng.integers(2**31)))  # dropout, the same after a resume
         for points in tqdm(np.array_split(order, max(1, len(order) // config.batch_size)),
                            desc=f"image branch epoch {epoch + 1}/{config.epochs}", leave=False):
             tokens, valid = train_table.batch(points)
@@ -526,7 +548,16 @@ def train_images(config: ImageTrainConfig, command: str = "") -> dict:
         if scores["val_spearman_learned_images"] > best[0]:
             best = (scores["val_spearman_learned_images"],
                     {k: v.detach().clone() for k, v in branch.state_dict().items()}, epoch + 1)
+        _save_stage2(checkpoint, {
+            "identity": identity, "epoch": epoch + 1, "branch": branch.state_dict(),
+            "optimizer": optimizer.state_dict(), "history": history, "best_score": best[0],
+            "best_state": best[1], "best_epoch": best[2],
+            "stage2_seconds": time.perf_counter() - stage2_started})
+        write_log(out, history)
+    if best[1] is None:
+        raise ValueError(f"{checkpoint}: no epoch to keep (epochs {config.epochs})")
     branch.load_state_dict(best[1])
+    stage2_seconds = time.perf_counter() - stage2_started
     record = {"manifest_sha256": manifest_hash(manifest), "dataset": str(config.dataset),
               "spatial_weights": str(spatial_path) if config.spatial_weights else
               "the shipped learned.pt", "train_scenes": train_scenes,
@@ -536,9 +567,10 @@ def train_images(config: ImageTrainConfig, command: str = "") -> dict:
               "val_spearman_learned_images": best[0],
               "val_spearman_learned": baseline["val_spearman_learned"],
               "history": json.dumps(history), "seconds": time.perf_counter() - started,
+              "stage2_epochs_per_hour": len(history) / max(stage2_seconds, 1e-9) * 3600,
               "train_points": len(train_table.targets), "device": device,
               "threads": torch.get_num_threads(),
-              "machine": f"{platform.node()} {platform.processor()} ({platform.machine()})",
+              "machine": describe_machine(),
               "torch": str(torch.__version__), "command": command,
               "preflight_max_range": config.preflight_max_range,
               "spatial_phase1_levels": spatial_config.get("phase1_levels", ["fine", "inter"]),
@@ -548,8 +580,50 @@ def train_images(config: ImageTrainConfig, command: str = "") -> dict:
     return record
 
 
+def _resumable_part(config: ImageTrainConfig, table_key: str) -> str:
+    """What a stage-2 checkpoint must match to be continued: the settings that shape the
+    training (not the epoch count, where it runs, or where files go) and the training table
+    (its key covers the dataset files, the spatial network and the feature network)."""
+    data = json.loads(json.dumps(dataclasses.asdict(config)))
+    for name in ("epochs", "out", "threads", "device", "cache_dir", "feature_weights"):
+        data.pop(name)
+    return json.dumps({"config": data, "train_table": table_key}, sort_keys=True)
+
+
+def _save_stage2(path: Path, state: dict) -> None:
+    partial = path.with_name(path.name + ".partial")
+    torch.save(state, partial)
+    partial.replace(path)
+
+
+def write_log(out: Path, history: list[dict]) -> None:
+    """Stage 2's CSV log and a PNG of its learning curves."""
+    with open(out / LOG_CSV, "w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(history[0]))
+        writer.writeheader()
+        writer.writerows(history)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    epochs = [row["epoch"] for row in history]
+    figure, (losses, ranks) = plt.subplots(1, 2, figsize=(10, 4))
+    losses.plot(epochs, [row["train_loss"] for row in history])
+    losses.set(xlabel="epoch", ylabel="binary cross entropy (+ monotone penalty)", title="training loss")
+    ranks.plot(epochs, [row["val_spearman_learned_images"] for row in history], label="learned_images")
+    ranks.plot(epochs, [row["val_spearman_learned"] for row in history], ":", label="spatial alone")
+    ranks.set(xlabel="epoch", ylabel="Spearman", title="validation completeness rank correlation")
+    ranks.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(out / CURVES_PNG, dpi=100)
+    plt.close(figure)
+
+
 def write_model_card(path: Path, record: dict) -> None:
     feature = record["feature_network"]
+    timing = (f"{record['seconds'] / 60:.1f} min, {record['train_points']} stage-2 training points, "
+              f"stage 2 at {record['stage2_epochs_per_hour']:.1f} epochs/hour (fp32)")
     history = "\n".join(f"| {r['epoch']} | {r['train_loss']:.4f} | {r['val_spearman_learned_images']:.3f} |"
                         for r in json.loads(record["history"]))
     path.write_text(f"""# Model card: learned reconstructability with pre-flight images
@@ -564,7 +638,7 @@ Weights: `{WEIGHTS}` (torch.load(weights_only=True)): the frozen spatial network
 | validation | {', '.join(record['validation_scenes'])} |
 | test scenes (never read in training) | {', '.join(record['test_scenes'])} |
 | command | `{record['command']}` |
-| time | {record['seconds'] / 60:.1f} min, {record['train_points']} stage-2 training points |
+| time | {timing} |
 | machine | {record['machine']}, torch {record['torch']}, {record['device']}, {record['threads']} threads |
 
 Feature network (stage 1): {feature['steps']} steps in {feature['seconds'] / 60:.1f} min on
