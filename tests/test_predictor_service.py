@@ -201,7 +201,7 @@ def test_unusable_proxies_are_refused_and_the_server_stays_up(isolated_ros, tmp_
         for k, (unusable, words) in enumerate(((ProxyMesh(), "whole triangles"),
                                                (huge, "over the limit"))):
             publisher.publish(usable)
-            wait_for(lambda k=k: server.output().count("proxy from /proxy/mesh") == k + 1, 30.0,
+            wait_for(lambda k=k: server.output().count("sample points") == k + 1, 30.0,  # taken in
                      "the usable proxy", server)
             assert call().error_code == PredictReconstructability.Response.OK
             publisher.publish(unusable)

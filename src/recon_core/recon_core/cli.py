@@ -329,7 +329,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if not isinstance(config, TrainConfig):  # the image branch (learning/train_images.py)
         from recon_core.learning import train_images
 
-        record = train_images.train_images(config, command=command)
+        record = train_images.train_images(config, resume=not args.no_resume, command=command)
         print(f"trained the image branch in {record['seconds'] / 60:.1f} min; validation Spearman "
               f"{record['val_spearman_learned_images']:.3f} (spatial alone "
               f"{record['val_spearman_learned']:.3f}) -> {out / train_images.WEIGHTS}, "

@@ -22,6 +22,11 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
+DOMAINS = random.sample(range(100, 200), 4)
+"""Distinct DDS domains for the planners this module runs (the module's one lives on while a
+test starts another)."""
+
+
 @contextlib.contextmanager
 def running_planner(*parameters: str):
     """view_planner and a client node spinning in this process, with ``name:=value``
@@ -30,7 +35,7 @@ def running_planner(*parameters: str):
     that a context other tests hold does not clash with it). Yields (planner, client, action
     client of ~/plan)."""
     with pytest.MonkeyPatch.context() as environment:
-        environment.setenv("ROS_DOMAIN_ID", str(random.randint(100, 200)))
+        environment.setenv("ROS_DOMAIN_ID", str(DOMAINS.pop()))
         environment.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
         context = rclpy.Context()
         rclpy.init(args=["--ros-args", "-p", "tour_time_limit_s:=0.2",

@@ -218,8 +218,9 @@ class ViewPlannerNode(Node):
         except ValueError as error:  # empty, malformed, or too large to sample
             # The scene changed and its new proxy is unusable: planning on the previous one
             # would fly a stale world, so goals are refused until a usable proxy arrives.
-            with self.planning_lock:
+            with self.planning_lock:  # samples held for the refused mesh go with it
                 self.planning_context, self.proxy_refused = None, str(error)
+                self.pending_samples = None
             self.get_logger().error(f"refusing /proxy/mesh: {error}; goals get NO_PROXY until "
                                     "a usable proxy arrives")
             self.proxy_arriving.clear()
@@ -271,8 +272,9 @@ class ViewPlannerNode(Node):
         """The planning context, waiting for a first proxy (or one being prepared) while the
         goal is not canceled: the graph may have just started, or the builder be at work."""
         deadline = time.monotonic() + self.proxy_wait_s
-        while (self.planning_context is None or self.proxy_arriving.is_set()) \
-                and self.proxy_refused is None and time.monotonic() < deadline and not canceled():
+        while (self.proxy_arriving.is_set()  # a newer proxy is being prepared: wait for it
+               or self.planning_context is None and self.proxy_refused is None) \
+                and time.monotonic() < deadline and not canceled():
             time.sleep(0.1)
         with self.planning_lock:
             context, refused = self.planning_context, self.proxy_refused

@@ -247,7 +247,9 @@ def write_log(out: Path, history: list[dict]) -> None:
     if not history:
         return
     with open(out / LOG_CSV, "w", newline="", encoding="utf-8") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(history[0]))
+        # Every row's columns: a run resumed from an older checkpoint has rows without the
+        # newer ones (left empty there).
+        writer = csv.DictWriter(handle, fieldnames=list(dict.fromkeys(k for row in history for k in row)))
         writer.writeheader()
         writer.writerows(history)
     import matplotlib
@@ -400,7 +402,10 @@ def train(config: TrainConfig, resume: bool = True, command: str = "") -> dict:
                           f" (accuracy output {scores['val_accuracy_spearman']:.3f})"))
         net.load_state_dict(state["best_model"])  # the phase's best epoch goes on
         state.setdefault("phase_results", {})[phase.name] = {
-            "best_epoch": state.get("best_epoch", 0), **state.get("best_scores", {})}
+            "best_epoch": state.get("best_epoch", 0),
+            # A checkpoint from before both scores were kept holds only the phase's own.
+            **state.get("best_scores", {"val_spearman": state["best_score"],
+                                        "val_accuracy_spearman": float("nan")})}
         state.update(phase=phase_index + 1, epoch=0, optimizer=None, best_score=-np.inf,
                      best_model=None, model=net.state_dict())
         _save_checkpoint(out, state)

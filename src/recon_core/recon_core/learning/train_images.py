@@ -457,8 +457,9 @@ def _file_spearman(values: np.ndarray, table: BranchTable) -> dict[str, float]:
             "val_spearman_learned_images": float(np.nanmean(images))}
 
 
-def train_images(config: ImageTrainConfig, command: str = "") -> dict:
-    """Both stages (module docstring); writes learned_images.pt and its model card."""
+def train_images(config: ImageTrainConfig, resume: bool = True, command: str = "") -> dict:
+    """Both stages (module docstring); writes learned_images.pt and its model card.
+    ``resume``: continue stage 2 from its checkpoint (False: start it over)."""
     from recon_core.learning.config import TrainConfig
     from recon_core.learning.train import split_entries
 
@@ -499,7 +500,7 @@ def train_images(config: ImageTrainConfig, command: str = "") -> dict:
     identity = _resumable_part(config, _table_key(config, splits.train, spatial_path, features,
                                                   config.seed))
     checkpoint = out / CHECKPOINT
-    if checkpoint.is_file():
+    if resume and checkpoint.is_file():
         stored = torch.load(checkpoint, map_location=device, weights_only=True)
         if stored["identity"] != identity:
             raise ValueError(f"{checkpoint} belongs to another configuration, spatial network or "
