@@ -36,6 +36,7 @@ from recon_core.prediction.learned import (
     TargetScale,
     bf16_is_fast,
     resolve_device,
+    save_payload,
     save_weights,
 )
 
@@ -229,12 +230,6 @@ def _phase_points(table: PointTable, phase: Phase, config: TrainConfig) -> tuple
     return torch.nonzero(_level_mask(table, phase.levels)).ravel(), accuracy_points
 
 
-def _save_checkpoint(out: Path, state: dict) -> None:
-    partial = out / (CHECKPOINT + ".partial")
-    torch.save(state, partial)
-    partial.replace(out / CHECKPOINT)
-
-
 def _resumable_part(config: TrainConfig) -> dict:
     """What must match for a checkpoint to be continued (epoch counts may grow)."""
     data = json.loads(json.dumps(dataclasses.asdict(config)))
@@ -243,15 +238,19 @@ def _resumable_part(config: TrainConfig) -> dict:
     return data
 
 
+def write_rows_csv(path: Path, rows: list[dict]) -> None:
+    """A training log as CSV, with every row's columns: a run resumed from an older
+    checkpoint has rows without the newer ones (left empty there)."""
+    with open(path, "w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(dict.fromkeys(k for row in rows for k in row)))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
 def write_log(out: Path, history: list[dict]) -> None:
     if not history:
         return
-    with open(out / LOG_CSV, "w", newline="", encoding="utf-8") as handle:
-        # Every row's columns: a run resumed from an older checkpoint has rows without the
-        # newer ones (left empty there).
-        writer = csv.DictWriter(handle, fieldnames=list(dict.fromkeys(k for row in history for k in row)))
-        writer.writeheader()
-        writer.writerows(history)
+    write_rows_csv(out / LOG_CSV, history)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -394,7 +393,7 @@ def train(config: TrainConfig, resume: bool = True, command: str = "") -> dict:
             state.update(epoch=epoch + 1, model=net.state_dict(),
                          optimizer=optimizer.state_dict(),
                          elapsed_s=time.perf_counter() - started)
-            _save_checkpoint(out, state)
+            save_payload(out / CHECKPOINT, state)
             write_log(out, state["history"])
             tqdm.write(f"{phase.name} epoch {epoch + 1}: train {row['train_loss']:.4f}, "
                        f"validation {val_loss:.4f}, Spearman {scores['val_spearman']:.3f}"
@@ -408,7 +407,7 @@ def train(config: TrainConfig, resume: bool = True, command: str = "") -> dict:
                                         "val_accuracy_spearman": float("nan")})}
         state.update(phase=phase_index + 1, epoch=0, optimizer=None, best_score=-np.inf,
                      best_model=None, model=net.state_dict())
-        _save_checkpoint(out, state)
+        save_payload(out / CHECKPOINT, state)
 
     elapsed = time.perf_counter() - started
     epochs = len(state["history"])

@@ -20,7 +20,6 @@ serves ``learned_images``.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import hashlib
 import json
@@ -40,7 +39,7 @@ from recon_core.learning.tables import manifest_hash, read_manifest, read_sample
 from recon_core.machine import describe_machine
 from recon_core.metrics import spearman
 from recon_core.prediction import image_branch as ib
-from recon_core.prediction.learned import load_weights, resolve_device
+from recon_core.prediction.learned import load_weights, resolve_device, save_payload
 from recon_core.prediction.models import SHIPPED_WEIGHTS
 
 WEIGHTS = "learned_images.pt"
@@ -549,7 +548,7 @@ def train_images(config: ImageTrainConfig, resume: bool = True, command: str = "
         if scores["val_spearman_learned_images"] > best[0]:
             best = (scores["val_spearman_learned_images"],
                     {k: v.detach().clone() for k, v in branch.state_dict().items()}, epoch + 1)
-        _save_stage2(checkpoint, {
+        save_payload(checkpoint, {
             "identity": identity, "epoch": epoch + 1, "branch": branch.state_dict(),
             "optimizer": optimizer.state_dict(), "history": history, "best_score": best[0],
             "best_state": best[1], "best_epoch": best[2],
@@ -591,18 +590,11 @@ def _resumable_part(config: ImageTrainConfig, table_key: str) -> str:
     return json.dumps({"config": data, "train_table": table_key}, sort_keys=True)
 
 
-def _save_stage2(path: Path, state: dict) -> None:
-    partial = path.with_name(path.name + ".partial")
-    torch.save(state, partial)
-    partial.replace(path)
-
-
 def write_log(out: Path, history: list[dict]) -> None:
     """Stage 2's CSV log and a PNG of its learning curves."""
-    with open(out / LOG_CSV, "w", newline="", encoding="utf-8") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(history[0]))
-        writer.writeheader()
-        writer.writerows(history)
+    from recon_core.learning.train import write_rows_csv
+
+    write_rows_csv(out / LOG_CSV, history)
     import matplotlib
 
     matplotlib.use("Agg")
