@@ -280,19 +280,28 @@ def test_plan_predict_and_fly_every_photo_position(graph, planned):
                                                           poses.append, 10)
     accepted, result, feedback, _ = send_goal(graph, "execute", mission_goal(plan.viewpoints, True),
                                               timeout_s=240.0)
-    graph["node"].destroy_subscription(subscription)
     graph["node"].destroy_subscription(pose_subscription)
     assert accepted
     assert result.error_code == 0, result.message + _logs(graph["out"], "")
     assert result.photos_taken == len(views)
     assert feedback and feedback[-1].current_item == len(views)
     assert [f.current_item for f in feedback] == sorted(f.current_item for f in feedback)
-    rclpy.spin_once(graph["node"], timeout_sec=0.5)
     assert fixes, "no telemetry on /mission_bridge/navsat"
+    # On a loaded machine the fixes taken in during the flight can trail the vehicle by seconds
+    # (CI once saw one 16 m up the descent), so the landed fix is the first of three in a row,
+    # received after the result, that agree.
+    after_landing = len(fixes)
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline and not (
+            len(fixes) >= after_landing + 3 and np.ptp([f.altitude for f in fixes[-3:]]) < 0.1):
+        rclpy.spin_once(graph["node"], timeout_sec=0.2)
+    graph["node"].destroy_subscription(subscription)
+    landed = [f.altitude for f in fixes[after_landing:]]
+    assert len(landed) >= 3 and np.ptp(landed[-3:]) < 0.1, landed
     # NavSatFix altitudes are above the ellipsoid: over Den Haag, EGM96 puts mean sea level about
     # 43 m above it. Landed at home, the fix is that much above the vehicle's own (AMSL) altitude.
     home_amsl = graph["fleet"].vehicle.home[2]
-    assert 40.0 < fixes[-1].altitude - home_amsl < 47.0, (fixes[-1].altitude, home_amsl)
+    assert 40.0 < landed[-1] - home_amsl < 47.0, (landed[-1], home_amsl)
     # ~/pose carries the attitude: the simulated point mass flies level, its nose on its heading.
     from recon_core.geometry.frames import quat_xyzw_to_matrix
 

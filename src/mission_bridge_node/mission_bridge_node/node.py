@@ -176,6 +176,7 @@ class MissionBridgeNode(LifecycleNode):
         self.client_lock = threading.Lock()
         self.safety: SafetyChecker | None = None
         self.proxy_origin: tuple[float, float, float] | None = None
+        self.proxy_refusal: str | None = None  # why the last /proxy/mesh could not be used
         self.active = False
         self.busy = False
         self.navsat_pub = None
@@ -306,10 +307,15 @@ class MissionBridgeNode(LifecycleNode):
         try:
             mesh = mesh_from_msg(msg)
         except ValueError as error:
-            self.get_logger().error(f"ignoring /proxy/mesh: {error}")
+            # Keeping the previous proxy would check missions against another scene: drop it,
+            # and refuse every mission until a usable one arrives (as view_planner does).
+            self.safety, self.proxy_origin, self.proxy_refusal = None, None, str(error)
+            self.get_logger().error(f"refusing /proxy/mesh: {error}; missions are refused until "
+                                    "a usable proxy arrives")
             return
         self.safety = SafetyChecker(mesh)
         self.proxy_origin = (msg.origin_latitude, msg.origin_longitude, msg.origin_altitude)
+        self.proxy_refusal = None
         self.get_logger().info(f"proxy received for validation: {len(mesh.faces)} faces")
 
     @property
@@ -392,6 +398,11 @@ class MissionBridgeNode(LifecycleNode):
         planned = len(views)
         earlier = views.subset(np.arange(first))  # taken by an earlier sortie
         views = views.subset(np.arange(first, planned))  # a resumed sortie flies the rest
+        safety, refusal = self.safety, self.proxy_refusal  # one proxy for the whole check
+        if safety is None and refusal is not None:
+            return self._fail(goal_handle, Result.VALIDATION_FAILED,
+                              f"the last /proxy/mesh was refused ({refusal}): cannot check the "
+                              "distance to buildings")
         if self.origin is None:
             return self._fail(goal_handle, Result.VALIDATION_FAILED,
                               "no map origin: set origin_* parameters or publish /proxy/mesh")
@@ -401,8 +412,7 @@ class MissionBridgeNode(LifecycleNode):
         except ValueError as error:
             return self._fail(goal_handle, Result.INVALID_REQUEST, f"bad goal limits: {error}")
         constraints = limits.constraints
-        problems = validate_mission(views, limits, self.safety, home=self.home,
-                                    firmware=self.firmware)
+        problems = validate_mission(views, limits, safety, home=self.home, firmware=self.firmware)
         if problems:
             return self._fail(goal_handle, Result.VALIDATION_FAILED,
                               "mission rejected before upload: " + " | ".join(problems))
@@ -429,7 +439,7 @@ class MissionBridgeNode(LifecycleNode):
                 return self._fail(goal_handle, Result.UPLOAD_FAILED,
                                   "the vehicle is armed and did not confirm HOLD: not replacing "
                                   "its mission")
-            ground_top = float(self.safety.terrain.heights.max()) \
+            ground_top = float(safety.terrain.heights.max()) \
                 if constraints.above_ground else None  # the terrain only where it counts
             client.install_fence(fence, FENCE_CEILING_PARAMS.get(self.firmware),
                                  fence_ceiling_m(constraints, self.home[2], ground_top))
