@@ -36,6 +36,17 @@ def test_views_and_legs_the_true_scene_blocks_are_counted():
     assert planner_eval._unsafe(checker, views, np.array([0.0, 0, 0]), constraints)[1] == 5
 
 
+def test_the_flown_tour_leaves_out_the_unsafe_views():
+    """Home, three views in a square's corners, home: without the middle view the tour cuts
+    the corner, and one photo stop fewer is counted."""
+    path = np.array([[0.0, 0, 0], [0, 10, 0], [10, 10, 0], [10, 0, 0], [0, 0, 0]])
+    length, time_s = planner_eval.flown_tour(path, np.array([False, True, False]), speed_m_s=2.0,
+                                             photo_time_s=3.0)
+    assert length == pytest.approx(20.0 + np.hypot(10.0, 10.0))
+    assert time_s == pytest.approx(length / 2.0 + 2 * 3.0)
+    assert planner_eval.flown_tour(path, np.zeros(3, bool), 2.0, 3.0) == pytest.approx((40.0, 29.0))
+
+
 def test_bad_requests_are_refused_before_any_work(tmp_path):
     with pytest.raises(ValueError, match="unknown planner"):
         planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), planners=("nope",))

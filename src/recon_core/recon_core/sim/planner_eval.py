@@ -36,6 +36,7 @@ from recon_core.planning import PLANNERS, PlanningContext, PlanRequest, plan_acq
 from recon_core.planning.constraints import FlightConstraints, SafetyChecker, flight_path
 from recon_core.planning.oblique import ObliqueGridConfig
 from recon_core.planning.parameters import build_config
+from recon_core.planning.tour import tour_length
 from recon_core.prediction.predictors import PREDICTORS
 from recon_core.sim.dataset import (
     SceneSpec,
@@ -154,6 +155,16 @@ def _unsafe(checker: SafetyChecker, views: ViewSet, home: np.ndarray,
     return ~view_ok, int((~legs_ok).sum())
 
 
+def flown_tour(path: np.ndarray, unsafe_views: np.ndarray, speed_m_s: float,
+                photo_time_s: float) -> tuple[float, float]:
+    """Length (m) and time (s) of the tour as flown: the planned ``path`` (home, the views in
+    order, home) less the views the true scene makes unsafe, at the cruise speed with a photo
+    stop at each view left (the planner's own estimate, on what is flown)."""
+    keep = np.concatenate([[True], ~np.asarray(unsafe_views, bool), [True]])
+    length = tour_length(np.asarray(path)[keep])
+    return length, length / speed_m_s + photo_time_s * int(keep.sum() - 2)
+
+
 def _percentiles(distances: np.ndarray) -> dict[str, float | None]:
     """Distance within which q % of the values lie (nearest rank; None where that is beyond
     the search, inf)."""
@@ -185,7 +196,7 @@ def _plan(config: PlannerEvalConfig, proxy: trimesh.Trimesh, planner: str, predi
     unset: the open ground nearest the map origin)."""
     request = plan_request(config, planner, predictor)
     samples = sample_surface(proxy, config.sample_spacing, seed=config.sim.seed)
-    return plan_acquisition(PlanningContext(proxy, samples), request), request.constraints
+    return plan_acquisition(PlanningContext(proxy, samples), request), request
 
 
 def run_one(out: Path, config: PlannerEvalConfig, scene, proxy: trimesh.Trimesh,
@@ -199,9 +210,10 @@ def run_one(out: Path, config: PlannerEvalConfig, scene, proxy: trimesh.Trimesh,
     directory.mkdir(parents=True, exist_ok=True)
     if not (directory / "views.json").exists():
         started = time.perf_counter()
-        plan, constraints = _plan(config, proxy, planner, predictor)
+        plan, request = _plan(config, proxy, planner, predictor)
         planning_time = time.perf_counter() - started
-        true_constraints = dataclasses.replace(constraints, min_distance_to_proxy=config.true_clearance_m,
+        true_constraints = dataclasses.replace(request.constraints,
+                                               min_distance_to_proxy=config.true_clearance_m,
                                                min_altitude=-np.inf, max_altitude=np.inf)
         unsafe_views, unsafe_legs = _unsafe(SafetyChecker(scene.mesh), plan.views, plan.path[0],
                                             true_constraints)
@@ -209,9 +221,12 @@ def run_one(out: Path, config: PlannerEvalConfig, scene, proxy: trimesh.Trimesh,
         if len(flown) == 0:
             raise ValueError(f"{name}: every one of the {len(plan.views)} planned views is unsafe "
                              "against the true scene")
+        length, flight_time = flown_tour(plan.path, unsafe_views, request.constraints.speed,
+                                         request.photo_time_s)
         plan_stats = {"planned_images": len(plan.views), "unsafe_views": int(unsafe_views.sum()),
-                      "unsafe_legs": unsafe_legs, "flight_time_s": plan.flight_time_s,
-                      "path_length_m": plan.path_length_m, "planning_time_s": planning_time,
+                      "unsafe_legs": unsafe_legs, "flight_time_s": flight_time,
+                      "path_length_m": length, "planned_flight_time_s": plan.flight_time_s,
+                      "planned_path_length_m": plan.path_length_m, "planning_time_s": planning_time,
                       "points_scored": plan.points_scored, "home": plan.path[0].tolist(),
                       "predicted_mean": plan.mean_reconstructability}
         (directory / "plan.json").write_text(json.dumps(plan_stats, indent=1))
@@ -342,7 +357,7 @@ def report_markdown(report: dict) -> str:
              f"Threshold {report['threshold_m']:.3f} m. Accuracy / completeness: distance (cm) "
              "within which 70/80/90/95 % of the points lie; '-' = beyond the 1 m search.",
              "Unsafe: planned views and tour legs the true scene puts closer than the clearance "
-             "(not flown).",
+             "(not flown). Images and flight time: the tour as flown, less the unsafe views.",
              "",
              "Registered: the images the reconstruction placed (a flight whose views connect "
              "weakly loses some, or splits into models of which the largest counts).",
