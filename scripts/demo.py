@@ -216,9 +216,8 @@ def run(args: argparse.Namespace) -> dict:
                 continue  # too many even if the safety check drops some: do not ask
             goal = _plan_goal(PlanAcquisition, "oblique", args.predictor, home, args.max_images,
                               sim.camera)
-            goal.front_overlap = goal.side_overlap = overlap
-            goal.flight_altitude = float(altitude)
-            goal.parameters_yaml = "margin: 0.0"
+            goal.parameters_yaml = json.dumps({"front_overlap": overlap, "side_overlap": overlap,
+                                               "flight_altitude": float(altitude), "margin": 0.0})
             answer = _call_action(executor, planner, goal, 300.0, lambda f: None)
             if answer.error_code == 0:
                 plans["oblique"] = answer

@@ -637,7 +637,8 @@ def test_planning_cancel_takes_effect_within_one_second(graph):
 
     node = graph["node"]
     # Dense overlaps: planning and scoring run for seconds, so the cancel lands mid-way.
-    goal = plan_goal(graph, front_overlap=0.92, side_overlap=0.92, flight_altitude=30.0)
+    goal = plan_goal(graph, parameters_yaml="{front_overlap: 0.92, side_overlap: 0.92, "
+                                            "flight_altitude: 30.0}")
     handle = _spin(node, graph["plan"].send_goal_async(goal), 30.0)
     assert handle.accepted
     time.sleep(0.5)

@@ -100,8 +100,7 @@ def _plan_once(isolated_ros, tmp_path, parameters: dict, params_file=None, **goa
         _publish_wall_proxy(node)
         action = ActionClient(node, PlanAcquisition, "/view_planner/plan")
         assert action.wait_for_server(timeout_sec=60.0), planner.output()
-        goal = PlanAcquisition.Goal(min_altitude=5.0, max_altitude=80.0, flight_altitude=40.0,
-                                    **goal_fields)
+        goal = PlanAcquisition.Goal(min_altitude=5.0, max_altitude=80.0, **goal_fields)
         goal.home.x, goal.home.y, goal.home.z = 25.0, 25.0, 1.0
         deadline = time.monotonic() + 60.0
         while answer is None and time.monotonic() < deadline:

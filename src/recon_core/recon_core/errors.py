@@ -38,6 +38,8 @@ class PlanningErrorCode(IntEnum):
     CANCELED = 6
     NO_PLAN = 7
     """ReplanMission only: no plan was made on this server, so there is nothing to re-plan."""
+    UNKNOWN_PREDICTOR = 8
+    """PlanAcquisition: no predictor of that name is registered."""
     INTERNAL_ERROR = 255
 
 

@@ -452,7 +452,7 @@ def test_parameters_are_typed_documented_and_validated():
 @pytest.mark.parametrize("change, code, words", [
     (dict(parameters={"max_sweeps": -1}), PlanningErrorCode.INVALID_REQUEST, "max_sweeps"),
     (dict(parameters={"bogus": 1}), PlanningErrorCode.INVALID_REQUEST, "bogus"),
-    (dict(predictor="no_such_predictor"), PlanningErrorCode.INVALID_REQUEST, "no_such_predictor"),
+    (dict(predictor="no_such_predictor"), PlanningErrorCode.UNKNOWN_PREDICTOR, "no_such_predictor"),
     (dict(geofence=[(200.0, 200.0), (210.0, 200.0), (210.0, 210.0)]),
      PlanningErrorCode.NO_FEASIBLE_PLAN, "no viewpoints"),
     (dict(max_flight_time_s=5.0), PlanningErrorCode.NO_FEASIBLE_PLAN, "flight time"),

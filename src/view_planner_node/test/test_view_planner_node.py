@@ -123,7 +123,7 @@ def test_every_planner_runs_through_the_action(graph, planner, parameters):
 
 @pytest.mark.parametrize("fields, code, words", [
     (dict(planner="nope"), PlanAcquisition.Result.UNKNOWN_PLANNER, "nope"),
-    (dict(planner="iterative", predictor="nope"), PlanAcquisition.Result.INVALID_REQUEST, "nope"),
+    (dict(planner="iterative", predictor="nope"), PlanAcquisition.Result.UNKNOWN_PREDICTOR, "nope"),
     (dict(planner="iterative", parameters_yaml="bogus: 1"),
      PlanAcquisition.Result.INVALID_REQUEST, "bogus"),
     (dict(planner="iterative", parameters_yaml="[not, a, mapping]"),
@@ -169,5 +169,5 @@ def test_unusable_proxies_are_refused_and_the_node_stays_up():
             assert words in result.message and time.monotonic() - started < 10.0
         publisher.publish(fill_mesh(ProxyMesh(), usable))
         wait_until(lambda: planner.planning_context is not None)
-        result, _, _ = send(action, goal("oblique", flight_altitude=30.0))
+        result, _, _ = send(action, goal("oblique", parameters_yaml="{flight_altitude: 30.0}"))
         assert result.error_code == PlanAcquisition.Result.OK, result.message

@@ -291,11 +291,9 @@ class ViewPlannerNode(Node):
                 camera = CameraModel.from_dict(camera_to_dict(goal.camera))
             except ValueError as error:
                 raise PlanningError(PlanningErrorCode.INVALID_REQUEST, f"camera: {error}") from None
-        d, g = self.defaults, self.grid_defaults
+        d = self.defaults
         values = [goal.min_altitude, goal.max_altitude, goal.min_distance_to_proxy,
-                  goal.max_flight_time_s, goal.front_overlap, goal.side_overlap,
-                  goal.flight_altitude, goal.oblique_pitch_deg, goal.speed,
-                  goal.home.x, goal.home.y, goal.home.z]
+                  goal.max_flight_time_s, goal.speed, goal.home.x, goal.home.y, goal.home.z]
         if not np.all(np.isfinite(values)):
             raise PlanningError(PlanningErrorCode.INVALID_REQUEST, "goal contains NaN or inf")
         constraints = FlightConstraints(
@@ -304,11 +302,7 @@ class ViewPlannerNode(Node):
             min_distance_to_proxy=_or_default(goal.min_distance_to_proxy, d.min_distance_to_proxy),
             max_images=goal.max_images, max_flight_time_s=goal.max_flight_time_s,
             speed=_or_default(goal.speed, d.speed), geofence=self.geofence)
-        grid = ObliqueGridConfig(
-            flight_altitude=_or_default(goal.flight_altitude, g.flight_altitude),
-            front_overlap=_or_default(goal.front_overlap, g.front_overlap),
-            side_overlap=_or_default(goal.side_overlap, g.side_overlap),
-            oblique_pitch_deg=_or_default(goal.oblique_pitch_deg, g.oblique_pitch_deg))
+        grid = dataclasses.replace(self.grid_defaults)  # the goal's parameters_yaml overrides it
         planner = goal.planner or "oblique"
         try:
             parameters = parse_parameters_text(goal.parameters_yaml)

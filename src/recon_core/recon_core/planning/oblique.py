@@ -18,7 +18,7 @@ from recon_core.geometry.terrain import Terrain, terrain_from_mesh
 
 @dataclass
 class ObliqueGridConfig:
-    """Grid parameters (the PlanAcquisition goal's grid fields override them when non-zero)."""
+    """Grid parameters (a PlanAcquisition goal's parameters_yaml overrides them by name)."""
 
     flight_altitude: float = 60.0
     """Flight altitude in the map frame (m above the origin, which the scene loaders put at

@@ -104,7 +104,7 @@ class PlanningContext:
 
     def predictor(self, name: str) -> Predictor:
         if name not in PREDICTORS:
-            raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
+            raise PlanningError(PlanningErrorCode.UNKNOWN_PREDICTOR,
                                 f"unknown predictor {name!r}; available: {sorted(PREDICTORS)}")
         if name not in self.loaded:
             try:
@@ -270,7 +270,7 @@ def validate_request(request: PlanRequest):
         raise PlanningError(PlanningErrorCode.UNKNOWN_PLANNER,
                             f"unknown planner {request.planner!r}; available: {sorted(PLANNERS)}")
     if request.predictor not in PREDICTORS:
-        raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
+        raise PlanningError(PlanningErrorCode.UNKNOWN_PREDICTOR,
                             f"unknown predictor {request.predictor!r}; available: "
                             f"{sorted(PREDICTORS)}")
     constraints = request.constraints
