@@ -79,7 +79,9 @@ class PlanRequest:
 @dataclass
 class PlanningContext:
     """The proxy a planner works on and the in-process prediction it is guided by: one ray
-    caster shared by visibility and safety, the sample points with normals, the predictors."""
+    caster shared by visibility and safety, the sample points with normals, the predictors.
+    The constraints and the budget are the goal's, so they travel in :class:`PlanRequest`:
+    a context lives as long as its proxy and serves every goal planned on it."""
 
     mesh: trimesh.Trimesh
     samples: SamplePoints | None = None
