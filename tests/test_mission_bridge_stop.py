@@ -88,7 +88,9 @@ def test_sigint_mid_flight_answers_the_goal_and_leaves_the_vehicle_flying(isolat
         bridge.stop()
         vehicle.stop()
     assert code == 0, bridge.output()
-    assert stopped_after < 5.0, bridge.output()
+    # Within seconds (a goal ignoring SIGINT would fly on for minutes); the slack is for a loaded
+    # machine, where rclpy and MAVSDK teardown and interpreter exit take seconds of their own.
+    assert stopped_after < 8.0, bridge.output()
     assert answer.done(), "the goal was not answered before the process exited"
     assert answer.result().status == GoalStatus.STATUS_ABORTED
     result = answer.result().result

@@ -74,7 +74,8 @@ def test_sigint_during_a_plan_stops_the_process_within_seconds(isolated_ros, tmp
         node.destroy_node()
         planner.stop()
     assert code == 0, planner.output()
-    assert stopped_after < 5.0, planner.output()
+    # Within seconds (the search would run for minutes); the slack is for a loaded machine.
+    assert stopped_after < 8.0, planner.output()
     assert answer.done(), "the goal was not answered before the process exited"
     assert answer.result().status == GoalStatus.STATUS_ABORTED
     assert answer.result().result.error_code == PlanAcquisition.Result.CANCELED

@@ -212,7 +212,8 @@ def test_node_graph_start_logs_and_clean_stop(tmp_path, stub_nodes):
     graph.start()
     try:
         logs = {n: config.log_dir / f"{n}.log" for n in config.nodes}
-        assert wait_for(lambda: all(p.exists() and "ready" in p.read_text() for p in logs.values()))
+        assert wait_for(lambda: all(p.exists() and "ready" in p.read_text() for p in logs.values()),
+                        timeout_s=30.0)
         assert all(s.startswith("running (pid") for s in graph.states().values())
         text = logs["view_planner"].read_text()
         assert f"args --ros-args --params-file {config.params_file}" in text

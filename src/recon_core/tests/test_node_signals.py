@@ -134,16 +134,22 @@ def test_stop_gives_up_on_a_goal_that_ignores_it():
 
 
 def test_stop_waits_for_a_goal_accepted_before_it_that_starts_late():
+    """A goal accepted just before the stop, whose execute task the executor runs only in the
+    stop's spinning (as rclpy's does): stop() must wait for it to end."""
     goals = GoalTracker()
     ended = threading.Event()
+    runner = threading.Thread(target=goals.counted(lambda _: (time.sleep(0.5), ended.set())),
+                              args=("goal",))
 
-    def late_goal():
-        time.sleep(0.1)  # accepted, its execute task not yet run when the stop begins
-        goals.counted(lambda _: (time.sleep(0.5), ended.set()))("goal")
+    class LateStart(CountingExecutor):
+        def spin_once(self, timeout_sec=None):
+            if self.calls == 1:  # the second spin dispatches the accepted goal
+                runner.start()
+                while goals.running == 0 and not ended.is_set():
+                    time.sleep(0.001)
+            super().spin_once(timeout_sec)
 
-    runner = threading.Thread(target=late_goal)
-    runner.start()
-    assert goals.stop(CountingExecutor(), timeout_s=5.0, answer_s=0.3)
+    assert goals.stop(LateStart(), timeout_s=5.0, answer_s=0.3)
     assert ended.is_set()
     runner.join(1.0)
 

@@ -113,14 +113,17 @@ def test_labels_rank_with_the_smith_baseline_on_the_oblique_flight(tiny):
 
 
 def test_a_second_run_resumes_and_a_lost_file_comes_back_identical(tiny):
-    out, manifest, first_seconds = tiny
+    out, manifest, _ = tiny
     assert json.loads((out / dataset.FORMAT_FILE).read_text()) == {"format_version": dataset.FORMAT_VERSION}
     lost = out / manifest["samples"][0]["file"]
     lost.unlink()
     (out / "manifest.json").unlink()  # unfinished: format.json alone lets it resume
-    started = time.monotonic()
+    flown = {path: path.stat().st_mtime_ns
+             for path in (out / "flights").rglob("reconstruction.npz")}
+    assert flown
     again = dataset.generate(dataset.PRESETS["tiny"](), out)
-    assert time.monotonic() - started < 0.5 * first_seconds
+    # No flight reconstructed again: each reconstruction's marker file is untouched.
+    assert {path: path.stat().st_mtime_ns for path in flown} == flown
     assert again["samples"] == manifest["samples"]  # same checksums: deterministic
 
 

@@ -93,7 +93,15 @@ def send(action, goal, cancel_after_s=None, timeout_s=120.0):
     while not result_future.done():
         assert time.monotonic() < deadline
         time.sleep(0.01)
-    return result_future.result().result, feedback, time.monotonic() - canceled_at
+    waited = time.monotonic() - canceled_at
+    # The last feedback travels on a topic, the result on a service: on a loaded machine it can
+    # arrive after the result, so wait until no more arrives.
+    count, quiet_since = len(feedback), time.monotonic()
+    while time.monotonic() - quiet_since < 0.3 and time.monotonic() < canceled_at + timeout_s + 3.0:
+        time.sleep(0.02)
+        if len(feedback) != count:
+            count, quiet_since = len(feedback), time.monotonic()
+    return result_future.result().result, feedback, waited
 
 
 def goal(planner, **fields):
