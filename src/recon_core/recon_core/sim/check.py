@@ -53,6 +53,13 @@ MIN_GROUP_POINTS = 20
 """Fewest points on each side of the coverage gain for it to count."""
 
 
+
+def _mean_of_defined(values) -> float:
+    """The mean of the values that are not NaN; NaN (and no warning) when none is."""
+    values = np.asarray(values, dtype=float)
+    defined = values[~np.isnan(values)]
+    return float(defined.mean()) if len(defined) else float("nan")
+
 def coverage_gain(counts: np.ndarray, completeness: np.ndarray) -> float:
     """Mean completeness of points seen by 3+ views minus that of points seen by 0-1 (NaN when
     either group has fewer than MIN_GROUP_POINTS)."""
@@ -157,7 +164,7 @@ def check(directory: Path, min_coverage_rho: float = 0.2, min_coverage_gain: flo
             f"expected {min_share_reacting:.0%})")
     result.stage_seconds = stage_totals(directory)
     for key, members in sorted(grouped.items()):
-        result.groups[key] = {name: float(np.nanmean([m[name] for m in members]))
+        result.groups[key] = {name: _mean_of_defined([m[name] for m in members])
                               for name in members[0] if name != "points"}
         result.groups[key]["files"] = len(members)
     return result
