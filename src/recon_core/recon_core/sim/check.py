@@ -53,12 +53,12 @@ MIN_GROUP_POINTS = 20
 """Fewest points on each side of the coverage gain for it to count."""
 
 
-
 def _mean_of_defined(values) -> float:
     """The mean of the values that are not NaN; NaN (and no warning) when none is."""
     values = np.asarray(values, dtype=float)
     defined = values[~np.isnan(values)]
     return float(defined.mean()) if len(defined) else float("nan")
+
 
 def coverage_gain(counts: np.ndarray, completeness: np.ndarray) -> float:
     """Mean completeness of points seen by 3+ views minus that of points seen by 0-1 (NaN when
