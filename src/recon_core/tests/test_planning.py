@@ -471,3 +471,29 @@ def test_an_empty_proposal_is_no_feasible_plan(scene, monkeypatch):
     with pytest.raises(PlanningError) as caught:
         plan_acquisition(PlanningContext(scene), req)
     assert caught.value.code == PlanningErrorCode.NO_FEASIBLE_PLAN
+
+
+def test_a_cancel_does_not_wait_for_a_slow_predictor_load(scene, monkeypatch):
+    """The learned predictors' first load takes seconds (torch, the weights): a cancel during it
+    is answered within the cancel poll, and the load, finished in the background, serves the
+    next goal without a second load. The slow load is the smith predictor made 3 s late."""
+    from recon_core.geometry.sampling import sample_surface
+    from recon_core.planning import pipeline
+
+    made = []
+
+    def slow_make(name, options):
+        made.append(name)
+        time.sleep(3.0)
+        return real_make("smith", options)
+
+    real_make = pipeline.make_predictor
+    monkeypatch.setattr(pipeline, "make_predictor", slow_make)
+    context = PlanningContext(scene, sample_surface(scene, 4.0, seed=0))
+    cancel_at = time.monotonic() + 0.5
+    with pytest.raises(PlanningError) as caught:
+        plan_acquisition(context, request(), Progress(canceled=lambda: time.monotonic() > cancel_at))
+    assert caught.value.code == PlanningErrorCode.CANCELED
+    assert time.monotonic() - cancel_at < 0.5, "the cancel waited for the load"
+    result = plan_acquisition(context, request())
+    assert len(result.views) > 0 and made == ["smith"]

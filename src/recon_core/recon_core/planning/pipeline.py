@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, wait
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -92,9 +94,10 @@ class PlanningContext:
     (`learned_images`); None = those predictors are refused."""
     options: PredictorOptions = field(default_factory=PredictorOptions)
     """How the learned predictors run (weights files, device, batch size)."""
-    loaded: dict[str, Predictor] = field(default_factory=dict, repr=False)
-    """The predictors made so far, by name. Contexts given the same dict share them, so a new
-    proxy or a re-plan's in-flight photos do not read the weights again."""
+    loaded: dict[str, Predictor | Future] = field(default_factory=dict, repr=False)
+    """The predictors made so far, by name (a Future while one is being made). Contexts given
+    the same dict share them, so a new proxy or a re-plan's in-flight photos do not read the
+    weights again."""
 
     def __post_init__(self):
         if self.safety is None and len(self.mesh.faces):  # an empty proxy is refused on use
@@ -104,16 +107,34 @@ class PlanningContext:
     def caster(self) -> RayCaster:
         return self.safety.caster
 
-    def predictor(self, name: str) -> Predictor:
+    def predictor(self, name: str, check: Callable[[], None] | None = None) -> Predictor:
+        """The predictor ``name``, made on first use. With ``check`` (a cancel check) it is
+        made in a thread and ``check`` runs every 0.1 s meanwhile: the learned predictors'
+        first load (torch and the weights) takes seconds, and a cancel must not wait for it.
+        A load left so goes on in the background, and the next goal takes its predictor."""
         if name not in PREDICTORS:
             raise PlanningError(PlanningErrorCode.UNKNOWN_PREDICTOR,
                                 f"unknown predictor {name!r}; available: {sorted(PREDICTORS)}")
         if name not in self.loaded:
-            try:
-                self.loaded[name] = make_predictor(name, self.options)
-            except PredictionError as error:
-                raise PlanningError(PlanningErrorCode.PREDICTOR_FAILED, error.message) from None
+            loading = Future()
+            self.loaded[name] = loading
+            threading.Thread(target=_make_into, args=(loading, name, self.options), daemon=True,
+                             name=f"load {name}").start()
         predictor = self.loaded[name]
+        if isinstance(predictor, Future):
+            loading = predictor
+            while check is not None and not loading.done():
+                check()
+                wait([loading], timeout=0.1)
+            try:
+                predictor = loading.result()
+            except Exception as error:
+                if self.loaded.get(name) is loading:
+                    del self.loaded[name]  # the next goal tries again (the file may be fixed)
+                if isinstance(error, PredictionError):
+                    raise PlanningError(PlanningErrorCode.PREDICTOR_FAILED, error.message) from None
+                raise
+            self.loaded[name] = predictor
         if getattr(predictor, "uses_preflight", False) and self.preflight is None:
             raise PlanningError(PlanningErrorCode.PREDICTOR_FAILED,
                                 f"{name} needs pre-flight images, and this planner holds none "
@@ -128,7 +149,16 @@ class PlanningContext:
             raise PlanningError(PlanningErrorCode.NO_PROXY,
                                 "the proxy has no sample points to plan for (empty proxy?)")
         return IncrementalEvaluator(self.samples.positions, self.samples.normals, camera,
-                                    self.caster, self.predictor(predictor), self.visibility, check)
+                                    self.caster, self.predictor(predictor, check), self.visibility,
+                                    check)
+
+
+def _make_into(future: Future, name: str, options: PredictorOptions) -> None:
+    """make_predictor(name, options) into ``future``: its predictor, or the error it raised."""
+    try:
+        future.set_result(make_predictor(name, options))
+    except BaseException as error:  # handed to whoever waits on the future
+        future.set_exception(error)
 
 
 class Progress:
