@@ -46,6 +46,22 @@ class NodeProcess:
         return self.process.returncode
 
 
+def bridge_and_vehicle(log_path: Path, home: tuple[float, float, float], speedup: float):
+    """A simulated vehicle at ``home`` (WGS84 deg, m; not started) and a mission_bridge process
+    on its MAVLink port, configuring and activating itself, the map origin at ``home``:
+    (bridge, vehicle)."""
+    from recon_core.flight.mavlink_client import free_udp_port
+    from recon_core.flight.vehicle_sim import SimulatedVehicle
+
+    port = free_udp_port()
+    vehicle = SimulatedVehicle(port, home=home, speed_m_s=10.0, speedup=speedup)
+    bridge = NodeProcess("mission_bridge_node.node", log_path, {
+        "mavlink_endpoint": f"udpin://127.0.0.1:{port}", "autostart": True,
+        "origin_latitude": home[0], "origin_longitude": home[1], "origin_altitude": home[2],
+        "connect_timeout_s": 10.0, "min_altitude": 10.0, "max_altitude": 120.0})
+    return bridge, vehicle
+
+
 def _described(what) -> str:
     return what() if callable(what) else what
 

@@ -8,10 +8,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
-from ros_helpers import NodeProcess, wait_for
+from ros_helpers import bridge_and_vehicle, wait_for
 
-from recon_core.flight.mavlink_client import free_udp_port
-from recon_core.flight.vehicle_sim import SimulatedVehicle
 from recon_core.geometry.camera import CameraModel, ViewSet
 from recon_core.geometry.frames import gimbal_to_optical
 from recon_core.msgconv import fill_mesh, fill_viewpoints
@@ -29,12 +27,7 @@ def test_an_unusable_proxy_refuses_missions_until_a_usable_one_arrives(isolated_
     from recon_interfaces.action import ExecuteMission
     from recon_interfaces.msg import ProxyMesh, ViewpointArray
 
-    port = free_udp_port()
-    vehicle = SimulatedVehicle(port, home=HOME, speed_m_s=10.0, speedup=5.0)
-    bridge = NodeProcess("mission_bridge_node.node", tmp_path / "mission_bridge.log", {
-        "mavlink_endpoint": f"udpin://127.0.0.1:{port}", "autostart": True,
-        "origin_latitude": HOME[0], "origin_longitude": HOME[1], "origin_altitude": HOME[2],
-        "connect_timeout_s": 10.0, "min_altitude": 10.0, "max_altitude": 120.0})
+    bridge, vehicle = bridge_and_vehicle(tmp_path / "mission_bridge.log", HOME, speedup=5.0)
     node = rclpy.create_node("mission_bridge_proxy_test", context=isolated_ros)
     executor = SingleThreadedExecutor(context=isolated_ros)
     executor.add_node(node)
