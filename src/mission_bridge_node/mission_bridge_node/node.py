@@ -308,8 +308,9 @@ class MissionBridgeNode(LifecycleNode):
             mesh = mesh_from_msg(msg)
         except ValueError as error:
             # Keeping the previous proxy would check missions against another scene: drop it,
-            # and refuse every mission until a usable one arrives (as view_planner does).
-            self.safety, self.proxy_origin, self.proxy_refusal = None, None, str(error)
+            # and refuse every mission until a usable one arrives (as view_planner does). The
+            # origin stays: a flight under way keeps its telemetry in map coordinates.
+            self.safety, self.proxy_refusal = None, str(error)
             self.get_logger().error(f"refusing /proxy/mesh: {error}; missions are refused until "
                                     "a usable proxy arrives")
             return
@@ -650,9 +651,13 @@ class MissionBridgeNode(LifecycleNode):
                 new_rest.rotations, rest.rotations, atol=1e-4):
             new_rest, note = None, f"{note}: the rest stays as it was, nothing uploaded"
         if new_rest is not None:
-            problems = validate_mission(new_rest, limits, self.safety, home=self.home,
+            safety, refusal = self.safety, self.proxy_refusal
+            problems = validate_mission(new_rest, limits, safety, home=self.home,
                                         firmware=self.firmware, start=position)
-            if problems:
+            if safety is None and refusal is not None:
+                note = (f"the re-plan cannot be checked: the last /proxy/mesh was refused "
+                        f"({refusal})")
+            elif problems:
                 note = "the re-plan failed validation: " + " | ".join(problems[:3])
             else:
                 items = waypoints_to_raw_items(

@@ -113,6 +113,18 @@ def test_two_planners_flown_scored_and_resumed(tmp_path):
     stamps = {p: p.stat().st_mtime_ns for p in (tmp_path / "runs").rglob("result.json")}
     assert planner_eval.evaluate_planners(config, tmp_path) == report  # resumed: nothing re-flown
     assert stamps == {p: p.stat().st_mtime_ns for p in (tmp_path / "runs").rglob("result.json")}
+    # A run recorded before the flown tour was: its flight time was the planned tour's (here a
+    # longer one, as with views dropped). Resumed, the table gets the flown tour's again.
+    old_path = tmp_path / "runs" / "smith2018__smith" / "result.json"
+    old = json.loads(old_path.read_text())
+    flown_time, flown_length = old["flight_time_s"], old["path_length_m"]
+    del old["planned_flight_time_s"], old["planned_path_length_m"]
+    old.update(flight_time_s=flown_time + 100.0, path_length_m=flown_length + 500.0)
+    old_path.write_text(json.dumps(old))
+    resumed = planner_eval.evaluate_planners(config, tmp_path)["runs"][0]
+    assert resumed["flight_time_s"] == pytest.approx(flown_time)
+    assert resumed["path_length_m"] == pytest.approx(flown_length)
+    assert resumed["planned_flight_time_s"] == flown_time + 100.0
 
 
 def test_percentiles_are_nearest_rank_and_none_beyond_the_search():

@@ -10,7 +10,7 @@ import trimesh
 from recon_core.errors import PlanningError, PlanningErrorCode
 from recon_core.flight.mission import MissionLimits, validate_mission
 from recon_core.geometry.camera import CameraModel
-from recon_core.geometry.frames import look_at
+from recon_core.geometry.frames import look_at, optical_to_gimbal
 from recon_core.geometry.sampling import sample_surface
 from recon_core.planning import PLANNERS, PlanningContext, PlanRequest, Progress, plan_acquisition
 from recon_core.planning.constraints import FlightConstraints, SafetyChecker, safe_takeoff_point
@@ -129,6 +129,19 @@ def test_iterative_beats_smith_at_equal_budget(small):
     iterative, _ = plan(small, "iterative", constraints)
     assert 30 <= len(smith.views) <= 40 and len(iterative.views) <= 40
     assert iterative.p10_reconstructability > smith.p10_reconstructability
+
+
+@pytest.mark.parametrize("altitude", [45.0, 70.0])
+def test_iterative_starts_its_lawn_mower_at_the_initial_grid_altitude(small, altitude):
+    """Without adjustments the start's nadir views stay where the lawn-mower put them (the
+    request's grid altitude is the default 60 m)."""
+    result, _ = plan(small, "iterative", FlightConstraints(min_altitude=5.0, max_altitude=80.0,
+                                                           max_images=20),
+                     initial_grid_altitude=altitude, adjust_evaluations=0, max_iterations=1)
+    _, pitch = optical_to_gimbal(result.views.rotations)
+    nadir = result.views.positions[np.isclose(pitch, -90.0, atol=0.01)]
+    assert len(nadir) >= 5
+    np.testing.assert_allclose(nadir[:, 2], altitude, atol=0.01)
 
 
 def test_iterative_meets_the_image_budget_within_its_time_limit(small, monkeypatch):

@@ -480,20 +480,22 @@ def test_a_cancel_does_not_wait_for_a_slow_predictor_load(scene, monkeypatch):
     from recon_core.geometry.sampling import sample_surface
     from recon_core.planning import pipeline
 
-    made = []
+    made, cancel_at = [], []
 
     def slow_make(name, options):
         made.append(name)
+        cancel_at.append(time.monotonic() + 0.5)  # the cancel comes 0.5 s into the load
         time.sleep(3.0)
         return real_make("smith", options)
 
     real_make = pipeline.make_predictor
     monkeypatch.setattr(pipeline, "make_predictor", slow_make)
     context = PlanningContext(scene, sample_surface(scene, 4.0, seed=0))
-    cancel_at = time.monotonic() + 0.5
     with pytest.raises(PlanningError) as caught:
-        plan_acquisition(context, request(), Progress(canceled=lambda: time.monotonic() > cancel_at))
+        plan_acquisition(context, request(), Progress(
+            canceled=lambda: bool(cancel_at) and time.monotonic() > cancel_at[0]))
     assert caught.value.code == PlanningErrorCode.CANCELED
-    assert time.monotonic() - cancel_at < 0.5, "the cancel waited for the load"
+    assert made == ["smith"], "canceled before the load began"
+    assert time.monotonic() - cancel_at[0] < 0.5, "the cancel waited for the load"
     result = plan_acquisition(context, request())
     assert len(result.views) > 0 and made == ["smith"]

@@ -15,11 +15,13 @@
     image_width: 800
     image_height: 600
     hfov_deg: 70.0
-    # Defaults for goal fields left at 0 (metres, m/s, degrees).
+    # Defaults for goal fields left at 0 (metres, m/s).
     min_altitude: 20.0
     max_altitude: 120.0
     min_distance_to_proxy: 8.0
     speed: 8.0
+    # The oblique grid's defaults (metres, 0..1, degrees); a goal's parameters_yaml overrides
+    # them by name. flight_altitude is also where the iterative planner's lawn-mower starts.
     flight_altitude: 60.0
     front_overlap: 0.8
     side_overlap: 0.7

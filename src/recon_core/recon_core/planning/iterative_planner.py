@@ -130,10 +130,13 @@ class IterativeConfig:
     """Angle about the point between an initial view and its nearest partner (degrees)."""
     initial_grid_share: float = 0.7
     """Share of the image budget given to a nadir lawn-mower before the first iteration
-    (Smith 2018's start, at the request's flight altitude or Smith's safe height above the
+    (Smith 2018's start, at ``initial_grid_altitude`` or Smith's safe height above the
     proxy if higher, with the densest overlap within that share), a
     regular backbone for the photogrammetry (module docstring); 0 = start from no views, as
     the paper does. Without an image budget there is no grid."""
+    initial_grid_altitude: float = 0.0
+    """Altitude of that lawn-mower (m, map z); 0 = the oblique grid's flight altitude (the
+    CLI's --altitude, view_planner's flight_altitude parameter)."""
     target_growth: float = 1.25
     """With an image budget, the factor the target grows by each time the 10th percentile
     reaches it; 1 = stop at the target."""
@@ -159,6 +162,8 @@ class IterativeConfig:
             raise ValueError("target_growth must be >= 1")
         if not 0 <= self.initial_grid_share < 1:
             raise ValueError("initial_grid_share must be in [0, 1)")
+        if self.initial_grid_altitude < 0:
+            raise ValueError("initial_grid_altitude must be >= 0 (0 = the flight altitude)")
 
 
 def sampling_probability(values: np.ndarray, neighbour_index: np.ndarray,
@@ -265,8 +270,8 @@ def plan_iterative(context: PlanningContext, request: PlanRequest, config: Itera
         evaluator.add(poses_of(request.initial))
         progress.report_values(1, evaluator)
     elif config.initial_grid_share and constraints.max_images:
-        altitude = min(max(safe_height(context, constraints), request.grid.flight_altitude),
-                       constraints.max_altitude)
+        wanted = config.initial_grid_altitude or request.grid.flight_altitude
+        altitude = min(max(safe_height(context, constraints), wanted), constraints.max_altitude)
         grid = nadir_lawn_mower(context, request.camera, altitude, 0.6,
                                 int(config.initial_grid_share * constraints.max_images),
                                 context.safety, constraints, fill_budget=True)

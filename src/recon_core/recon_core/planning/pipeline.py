@@ -115,12 +115,12 @@ class PlanningContext:
         if name not in PREDICTORS:
             raise PlanningError(PlanningErrorCode.UNKNOWN_PREDICTOR,
                                 f"unknown predictor {name!r}; available: {sorted(PREDICTORS)}")
-        if name not in self.loaded:
-            loading = Future()
-            self.loaded[name] = loading
-            threading.Thread(target=_make_into, args=(loading, name, self.options), daemon=True,
-                             name=f"load {name}").start()
-        predictor = self.loaded[name]
+        with _LOADING:  # goals at once share one load
+            predictor = self.loaded.get(name)
+            if predictor is None:
+                predictor = self.loaded[name] = Future()
+                threading.Thread(target=_make_into, args=(predictor, name, self.options),
+                                 daemon=True, name=f"load {name}").start()
         if isinstance(predictor, Future):
             loading = predictor
             while check is not None and not loading.done():
@@ -128,13 +128,16 @@ class PlanningContext:
                 wait([loading], timeout=0.1)
             try:
                 predictor = loading.result()
-            except Exception as error:
-                if self.loaded.get(name) is loading:
-                    del self.loaded[name]  # the next goal tries again (the file may be fixed)
+            except BaseException as error:
+                with _LOADING:
+                    if self.loaded.get(name) is loading:
+                        del self.loaded[name]  # the next goal tries again (the file may be fixed)
                 if isinstance(error, PredictionError):
                     raise PlanningError(PlanningErrorCode.PREDICTOR_FAILED, error.message) from None
                 raise
-            self.loaded[name] = predictor
+            with _LOADING:
+                if self.loaded.get(name) is loading:
+                    self.loaded[name] = predictor
         if getattr(predictor, "uses_preflight", False) and self.preflight is None:
             raise PlanningError(PlanningErrorCode.PREDICTOR_FAILED,
                                 f"{name} needs pre-flight images, and this planner holds none "
@@ -151,6 +154,10 @@ class PlanningContext:
         return IncrementalEvaluator(self.samples.positions, self.samples.normals, camera,
                                     self.caster, self.predictor(predictor, check), self.visibility,
                                     check)
+
+
+_LOADING = threading.Lock()
+"""Guards every context's ``loaded`` dict while a predictor is looked up, started or dropped."""
 
 
 def _make_into(future: Future, name: str, options: PredictorOptions) -> None:

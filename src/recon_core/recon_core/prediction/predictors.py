@@ -164,8 +164,7 @@ class LearnedPredictor:
         except (learned.LearnedModelError, ValueError) as error:
             raise PredictionError(PredictionErrorCode.MODEL_UNAVAILABLE,
                                   f"learned predictor: {error}") from None
-        if options.threads > 0:
-            torch.set_num_threads(options.threads)
+        self._threads = _TorchThreads(torch, options.threads)
         self.batch_size = options.batch_size
         self.output = learned.TARGETS.index(options.target)
         self.scale = model.scales[options.target]
@@ -179,9 +178,24 @@ class LearnedPredictor:
                 and np.all(np.isfinite(views.positions)) and np.all(np.isfinite(views.rotations))):
             raise PredictionError(PredictionErrorCode.INVALID_REQUEST,
                                   "points, normals and views must be finite (NaN or inf given)")
+        self._threads.apply()
         outputs = self._predict_points(self.net, points, normals, views, visibility,
                                        self.batch_size, self.device)
         return self.scale.decode(outputs[:, self.output])
+
+
+class _TorchThreads:
+    """torch's intra-op thread count (``threads``; 0 = torch's default), set in the thread
+    that predicts: it is per thread, and a predictor is made in one thread (a loader) and
+    used from others (an executor's)."""
+
+    def __init__(self, torch, threads: int):
+        self._torch, self.threads = torch, threads
+        self.apply()
+
+    def apply(self) -> None:
+        if self.threads > 0 and self._torch.get_num_threads() != self.threads:
+            self._torch.set_num_threads(self.threads)
 
 
 @register_predictor("learned_images", "the paper's network with its image branch: completeness "
@@ -210,8 +224,7 @@ class LearnedImagesPredictor:
         except learned.LearnedModelError as error:
             raise PredictionError(PredictionErrorCode.MODEL_UNAVAILABLE,
                                   f"learned_images: {error}") from None
-        if options.threads > 0:
-            torch.set_num_threads(options.threads)
+        self._threads = _TorchThreads(torch, options.threads)
         self.batch_size = max(1, options.batch_size)
         self._image_branch = image_branch
         self._bound, self._mapped, self._maps, self._tokens = (None, None), [], None, None
@@ -222,6 +235,7 @@ class LearnedImagesPredictor:
             raise PredictionError(PredictionErrorCode.MODEL_UNAVAILABLE,
                                   "learned_images needs pre-flight images, and none were given "
                                   "(recon_predictor and view_planner: preflight_dir)")
+        self._threads.apply()
         with self._lock:
             if self._bound[0] is not preflight or self._bound[1] is not caster:  # new images or proxy
                 self._maps = self._feature_maps(preflight.images)

@@ -165,6 +165,24 @@ def flown_tour(path: np.ndarray, unsafe_views: np.ndarray, speed_m_s: float,
     return length, length / speed_m_s + photo_time_s * int(keep.sum() - 2)
 
 
+def _with_flown_tour(stats: dict, directory: Path, config: PlannerEvalConfig, planner: str,
+                     predictor: str) -> dict:
+    """``stats`` of a run planned before the flown tour was recorded (its flight_time_s and
+    path_length_m are the planned tour's) with the flown tour's values, recomputed from the
+    views flown (views.json, in flying order) and home, so that a resumed table does not mix
+    the two."""
+    if "planned_flight_time_s" in stats:
+        return stats
+    flown = load_views(directory / "views.json")
+    request = plan_request(config, planner, predictor)
+    path = np.vstack([stats["home"], flown.positions, stats["home"]])
+    length, flight_time = flown_tour(path, np.zeros(len(flown), bool), request.constraints.speed,
+                                     request.photo_time_s)
+    return {**stats, "planned_flight_time_s": stats["flight_time_s"],
+            "planned_path_length_m": stats["path_length_m"], "flight_time_s": flight_time,
+            "path_length_m": length}
+
+
 def _percentiles(distances: np.ndarray) -> dict[str, float | None]:
     """Distance within which q % of the values lie (nearest rank; None where that is beyond
     the search, inf)."""
@@ -206,7 +224,8 @@ def run_one(out: Path, config: PlannerEvalConfig, scene, proxy: trimesh.Trimesh,
     directory = out / "runs" / name
     result_path = directory / "result.json"
     if result_path.exists():
-        return json.loads(result_path.read_text())
+        return _with_flown_tour(json.loads(result_path.read_text()), directory, config, planner,
+                                predictor)
     directory.mkdir(parents=True, exist_ok=True)
     if not (directory / "views.json").exists():
         started = time.perf_counter()
@@ -236,7 +255,8 @@ def run_one(out: Path, config: PlannerEvalConfig, scene, proxy: trimesh.Trimesh,
         partial_views = directory / "views.partial.json"
         save_views(partial_views, flown, kind="true", planner=planner, predictor=predictor)
         partial_views.replace(directory / "views.json")
-    plan_stats = json.loads((directory / "plan.json").read_text())
+    plan_stats = _with_flown_tour(json.loads((directory / "plan.json").read_text()), directory,
+                                  config, planner, predictor)
     score = score_flight(directory, scene, truth_samples, config.sim, config.threshold)
     result = {"planner": planner, "predictor": predictor, "images": score.pop("images"),
               "registered_images": score.pop("registered_images"), **plan_stats, **score}
