@@ -302,7 +302,6 @@ class ViewPlannerNode(Node):
             min_distance_to_proxy=_or_default(goal.min_distance_to_proxy, d.min_distance_to_proxy),
             max_images=goal.max_images, max_flight_time_s=goal.max_flight_time_s,
             speed=_or_default(goal.speed, d.speed), geofence=self.geofence)
-        grid = dataclasses.replace(self.grid_defaults)  # the goal's parameters_yaml overrides it
         planner = goal.planner or "oblique"
         try:
             parameters = parse_parameters_text(goal.parameters_yaml)
@@ -314,7 +313,7 @@ class ViewPlannerNode(Node):
                                 f"planner_parameters for {planner!r} is not a mapping")
         return PlanRequest(camera=camera, planner=planner,
                            predictor=goal.predictor or self.default_predictor,
-                           constraints=constraints, grid=grid,
+                           constraints=constraints, grid=self.grid_defaults,
                            parameters={**defaults, **parameters},
                            home=np.array([goal.home.x, goal.home.y, goal.home.z]),
                            tour=self.tour)
