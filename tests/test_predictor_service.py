@@ -215,3 +215,58 @@ def test_unusable_proxies_are_refused_and_the_server_stays_up(isolated_ros, tmp_
         executor.shutdown()
         node.destroy_node()
         assert server.stop() == 0 or server.process.returncode in (-15,), server.output()
+
+
+@pytest.mark.parametrize("damage, words", [("missing", "does not exist"), ("truncated", "truncated"),
+                                           ("feature_version", "feature version")])
+def test_unusable_weights_are_answered_with_a_code_and_the_server_stays_up(isolated_ros, tmp_path,
+                                                                           damage, words):
+    """A weights file that is missing, cut short or of another feature version: `learned` is
+    answered MODEL_UNAVAILABLE with the reason, and the heuristics keep being served."""
+    import rclpy
+    import torch
+    import trimesh
+    from rclpy.executors import SingleThreadedExecutor
+
+    from recon_core.prediction.models import SHIPPED_WEIGHTS
+    from recon_interfaces.srv import PredictReconstructability
+
+    weights = tmp_path / "learned.pt"
+    if damage == "truncated":
+        weights.write_bytes(SHIPPED_WEIGHTS.read_bytes()[:4096])
+    elif damage == "feature_version":
+        torch.save(torch.load(SHIPPED_WEIGHTS, weights_only=True) | {"feature_version": 1}, weights)
+    trimesh.creation.box((60, 60, 10)).export(tmp_path / "proxy.ply")
+    server = NodeProcess("recon_predictor_node.node", tmp_path / "recon_predictor.log",
+                         {"proxy_path": str(tmp_path / "proxy.ply"), "sample_spacing": 4.0,
+                          "weights": str(weights)})
+    node = rclpy.create_node("predictor_weights_client", context=isolated_ros)
+    executor = SingleThreadedExecutor(context=isolated_ros)
+    executor.add_node(node)
+    client = node.create_client(PredictReconstructability, "/recon_predictor/predict")
+    try:
+        wait_for(lambda: client.wait_for_service(timeout_sec=0.2), 60.0, "the predict service",
+                 server)
+        wait_for(lambda: "sample points" in server.output(), 60.0, "the proxy to load", server)
+        positions, quats = oblique_views()
+
+        def call(predictor):
+            request = PredictReconstructability.Request(predictor=predictor)
+            fill_camera(request.camera, CAMERA)
+            request.view_positions = float32_field(positions)
+            request.view_orientations = float32_field(quats)
+            future = client.call_async(request)
+            executor.spin_until_future_complete(future, timeout_sec=60.0)
+            assert future.done(), "no answer within 60 s"
+            return future.result()
+
+        for _ in range(2):  # asked again: the same answer, not a crash on a half-made predictor
+            answer = call("learned")
+            assert answer.error_code == PredictReconstructability.Response.MODEL_UNAVAILABLE, answer.message
+            assert words in answer.message and str(weights) in answer.message
+        assert call("smith").error_code == PredictReconstructability.Response.OK
+        assert server.process.poll() is None  # still serving
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        assert server.stop() == 0 or server.process.returncode in (-15,), server.output()

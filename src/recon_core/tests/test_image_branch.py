@@ -173,6 +173,29 @@ def test_image_weights_round_trip_and_bad_files(tmp_path):
     torch.save(payload, tmp_path / "mismatch.pt")
     with pytest.raises(LearnedModelError, match="usable image branch"):
         ib.load_image_weights(tmp_path / "mismatch.pt")
+    payload = torch.load(path, weights_only=True)
+    payload["image_branch"]["config"]["token_columns"] = "some"
+    torch.save(payload, tmp_path / "columns.pt")
+    with pytest.raises(LearnedModelError, match="token_columns must be one of"):
+        ib.load_image_weights(tmp_path / "columns.pt")
+    payload = torch.load(path, weights_only=True)
+    payload["image_branch"]["state_dict"]["head.0.weight"][0, 0] = float("nan")
+    torch.save(payload, tmp_path / "diverged.pt")
+    with pytest.raises(LearnedModelError, match="1 tensors hold NaN or inf .first: head.0.weight"):
+        ib.load_image_weights(tmp_path / "diverged.pt")
+
+
+def test_tokens_made_in_chunks_are_the_tokens_made_at_once(tmp_path, preflight, monkeypatch):
+    scene, views, images, _, samples = preflight
+    _write_image_weights(tmp_path / "learned_images.pt")
+    model = ib.load_image_weights(tmp_path / "learned_images.pt")
+    maps, caster = ib.feature_maps(model.features, images), RayCaster(scene.mesh)
+    at_once = ib.TokenCache().tokens(model, samples.positions, samples.normals, views, maps, caster)
+    monkeypatch.setattr(ib.TokenCache, "CHUNK_POINTS", 7)
+    chunked = ib.TokenCache().tokens(model, samples.positions, samples.normals, views, maps, caster)
+    assert len(samples) > 10 * 7 and len(at_once.tokens) > len(samples)  # many chunks, real tokens
+    np.testing.assert_array_equal(chunked.indptr, at_once.indptr)
+    np.testing.assert_array_equal(chunked.tokens, at_once.tokens)
 
 
 def test_a_preflight_folder_loads_and_a_missing_image_is_named(tmp_path, preflight):
@@ -216,7 +239,6 @@ def test_the_engine_serves_use_images_with_preflight_images(tmp_path, preflight)
     assert np.abs(values - without.values).max() > 0.01  # the branch changed them
     again = engine.predict("learned_images", None, None, flight)
     np.testing.assert_allclose(again.values, values)
-    assert json.dumps(float(values.mean()))
 
 
 def test_a_planner_evaluates_learned_images_incrementally(tmp_path, preflight):
@@ -281,6 +303,23 @@ def test_photos_appended_to_the_preflight_get_maps_of_their_own_only(tmp_path, p
                             options=PredictorOptions(image_weights=str(weights)))
     np.testing.assert_allclose(values, predict(fresh), atol=1e-5)
     assert np.abs(values - predict(context)).max() > 1e-4  # the photos changed the prediction
+
+
+def test_the_evaluation_refuses_an_image_branch_on_another_spatial_network(tmp_path):
+    """learned and learned_images must share their spatial network, or the eval's increase
+    of one over the other compares two networks."""
+    from recon_core.learning.evaluate import evaluate_predictor
+    from recon_core.prediction import learned
+
+    _write_image_weights(tmp_path / "learned_images.pt")  # on the shipped spatial network
+    scales = learned.load_weights(SHIPPED_WEIGHTS).scales
+    torch.manual_seed(3)
+    learned.save_weights(tmp_path / "other.pt", learned.SpatialNet(learned.NetworkConfig(width=32,
+                                                                                        feedforward=64)),
+                         scales)
+    with pytest.raises(ValueError, match="trained on another spatial network"):
+        evaluate_predictor(tmp_path / "no_dataset_needed", tmp_path / "other.pt",
+                           image_weights=tmp_path / "learned_images.pt")
 
 
 def test_image_configs_merge_nested_fields_and_name_unknown_ones(tmp_path):

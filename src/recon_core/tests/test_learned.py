@@ -84,6 +84,28 @@ def test_weights_round_trip_and_bad_files(tmp_path):
         torch.save(payload | change, tmp_path / "changed.pt")
         with pytest.raises(learned.LearnedModelError, match=message):
             learned.load_weights(tmp_path / "changed.pt")
+    diverged = {**payload, "state_dict": dict(payload["state_dict"])}
+    name = next(iter(diverged["state_dict"]))
+    diverged["state_dict"][name] = torch.full_like(diverged["state_dict"][name], float("inf"))
+    torch.save(diverged, tmp_path / "diverged.pt")
+    with pytest.raises(learned.LearnedModelError, match=f"hold NaN or inf .first: {name}"):
+        learned.load_weights(tmp_path / "diverged.pt")
+
+
+def test_devices_are_checked_where_they_are_named():
+    assert learned.resolve_device("cpu") == "cpu"
+    assert learned.resolve_device("auto") == ("cuda" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(ValueError, match="auto, cpu, cuda or cuda:N"):
+        learned.resolve_device("gpu")
+    # A GPU this machine lacks: said so, not reported later as an unreadable weights file.
+    with pytest.raises(ValueError, match="CUDA device"):
+        learned.resolve_device(f"cuda:{torch.cuda.device_count()}")
+    for bad in ("gpu", "cuda:", "cuda:x", ""):
+        with pytest.raises(ValueError, match="device must be"):
+            PredictorOptions(device=bad)
+    with pytest.raises(PredictionError) as error:
+        make_predictor("learned", PredictorOptions(device=f"cuda:{torch.cuda.device_count()}"))
+    assert error.value.code == Code.MODEL_UNAVAILABLE and "CUDA device" in error.value.message
 
 
 def test_target_scales_decode_what_they_encode():

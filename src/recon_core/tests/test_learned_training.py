@@ -156,11 +156,41 @@ def test_a_finished_run_resumes_without_retraining_and_extends(trained):
         train(dataclasses.replace(config, seed=5))
 
 
-def test_eval_predictor_on_the_test_split_beats_chance(trained, tmp_path):
+def test_a_run_on_a_dataset_regenerated_at_its_path_is_not_continued(trained, tmp_path):
+    """The same configuration, the same dataset path, other labels: the checkpoint is refused
+    (continuing it would ship the old network stamped with the new data's hash)."""
+    import shutil
+
+    import torch
+
+    dataset, run, config, _ = trained
+    regenerated, resumed = tmp_path / "dataset", tmp_path / "run"
+    shutil.copytree(dataset, regenerated)
+    shutil.copytree(run, resumed)
+    manifest = json.loads((regenerated / "manifest.json").read_text())
+    entry = manifest["samples"][0]
+    with np.load(regenerated / entry["file"]) as data:
+        arrays = dict(data)
+    arrays["completeness_target"] = arrays["completeness_target"][::-1].copy()
+    np.savez_compressed(regenerated / entry["file"], **arrays)
+    entry["sha256"] = hashlib.sha256((regenerated / entry["file"]).read_bytes()).hexdigest()
+    (regenerated / "manifest.json").write_text(json.dumps(manifest))
+    # The copied run as if it had been made at this path, before the labels changed.
+    state = torch.load(resumed / CHECKPOINT, weights_only=True)
+    state["config"]["dataset"] = str(regenerated)
+    torch.save(state, resumed / CHECKPOINT)
+    moved = dataclasses.replace(config, dataset=str(regenerated), out=str(resumed))
+    with pytest.raises(ValueError, match="another configuration or dataset .differing: manifest_sha256"):
+        train(moved, command="test")
+
+
+def test_eval_predictor_on_the_test_split_beats_chance(trained, tmp_path, capsys):
     dataset, run, _, _ = trained
     out = tmp_path / "eval.json"
     assert main(["eval", "predictor", "--dataset", str(dataset), "--weights", str(run / WEIGHTS),
                  "--out", str(out)]) == 0
+    # Other weights than the shipped ones bring no image branch: the empty column is explained.
+    assert "learned_images: not evaluated; name the image branch" in capsys.readouterr().out
     result = json.loads(out.read_text())
     assert {r["scene"] for r in result["rows"]} == {"houses_c"}
     assert {r["target"] for r in result["rows"]} == {"accuracy", "completeness"}
@@ -219,3 +249,19 @@ def test_train_command_and_config_errors(tmp_path):
     assert main(["train", "--config", "nonexistent", "--out", str(tmp_path)]) == 2
     assert main(["train", "--config", "tiny", "--dataset", str(tmp_path / "none"),
                  "--out", str(tmp_path / "run")]) == 2
+
+
+def test_a_feature_table_is_the_same_whatever_the_order_of_its_entries(trained, tmp_path):
+    """The cache key does not see the order of the entries, so the table must not depend on
+    it: each point keeps its own file's labels (and so its level and scene)."""
+    from recon_core.learning.tables import build_table
+
+    dataset = trained[0]
+    entries = json.loads((dataset / "manifest.json").read_text())["samples"][:4]
+    first = build_table(dataset, entries, 8, tmp_path)
+    cached = build_table(dataset, entries[::-1], 8, tmp_path)  # read from the cache just made
+    assert [e["file"] for e in cached.files] == [e["file"] for e in first.files]
+    for entry in entries:
+        own = np.asarray(cached.file_id) == [e["file"] for e in cached.files].index(entry["file"])
+        np.testing.assert_array_equal(np.asarray(cached.completeness)[own],
+                                      read_sample_file(dataset, entry).completeness.astype(np.float32))

@@ -186,6 +186,16 @@ def test_cityjson_scene_from_the_command_line(tmp_path):
     (entry,) = manifest["samples"]
     assert entry["family"] == "cityjson" and entry["level"] == "box"
     assert entry["labelled_points"] > 0
+    # The predictors are evaluated on it like on any dataset of the lab (its scene is 'train').
+    done = subprocess.run([sys.executable, "-m", "recon_core.cli", "eval", "predictor", "--dataset",
+                           str(tmp_path / "out"), "--split", "all", "--out", str(tmp_path / "eval.json")],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    rows = json.loads((tmp_path / "eval.json").read_text())["rows"]
+    assert {(r["scene"], r["proxy"], r["target"]) for r in rows} == {(entry["scene"], "box", "completeness")}
+    with np.load(tmp_path / "out" / entry["file"]) as sample:
+        labelled = int(np.isfinite(sample["completeness_target"]).sum())
+    assert all(r["n_points"] == labelled > 0 and np.isfinite(r["spearman"]["smith"]) for r in rows)
 
 
 def micro_config() -> dataset.SimConfig:
@@ -399,6 +409,9 @@ def test_the_image_branch_trains_on_the_dataset_and_fills_the_eval_column(tiny, 
     assert len(now) == config.epochs + 1 and now[:config.epochs] == earlier
     with pytest.raises(ValueError, match="another configuration"):
         train_images(dataclasses.replace(config, learning_rate=2 * config.learning_rate), command="test")
+    # The feature network in the folder was pretrained with other settings: not silently reused.
+    with pytest.raises(ValueError, match="pretrained on other pre-flight images or settings"):
+        train_images(dataclasses.replace(config, pretrain_steps=config.pretrain_steps + 1), command="test")
     assert record["feature_network"]["steps"] == config.pretrain_steps
     assert record["train_points"] > 0 and np.isfinite(record["val_spearman_learned_images"])
     result = evaluate_predictor(out, split="all", image_weights=run / WEIGHTS)

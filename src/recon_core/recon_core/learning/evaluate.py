@@ -15,6 +15,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from recon_core.learning.tables import read_manifest, read_sample_file
@@ -46,8 +47,14 @@ def evaluate_predictor(dataset: Path, weights: Path | None = None, split: str = 
     model = load_weights(Path(weights or SHIPPED_WEIGHTS), device)
     if image_weights is None and weights is None and SHIPPED_IMAGE_WEIGHTS.is_file():
         image_weights = SHIPPED_IMAGE_WEIGHTS  # the shipped pair; other weights name their own
-    images = ImageColumn(Path(dataset), load_image_weights(image_weights, device), batch_size, device) \
-        if image_weights else None
+    images = None
+    if image_weights:
+        image_model = load_image_weights(image_weights, device)
+        if not _same_network(image_model.spatial.net, model.net):
+            raise ValueError(f"{image_weights} was trained on another spatial network than "
+                             f"{weights or SHIPPED_WEIGHTS}: learned and learned_images would not "
+                             "share one, and their difference would mean nothing")
+        images = ImageColumn(Path(dataset), image_model, batch_size, device)
     manifest = read_manifest(Path(dataset))
     entries = [e for e in manifest["samples"] if split == "all" or e["split"] == split]
     if not entries:
@@ -89,6 +96,12 @@ def evaluate_predictor(dataset: Path, weights: Path | None = None, split: str = 
     return {"dataset": str(dataset), "split": split, "weights": str(weights or SHIPPED_WEIGHTS),
             "image_weights": str(image_weights) if image_weights else None,
             "rows": rows, "mean": _means(rows)}
+
+
+def _same_network(first, second) -> bool:
+    """Whether two spatial networks hold the same weights."""
+    a, b = first.state_dict(), second.state_dict()
+    return a.keys() == b.keys() and all(torch.equal(a[k].cpu(), b[k].cpu()) for k in a)
 
 
 class ImageColumn:

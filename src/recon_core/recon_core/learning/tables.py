@@ -145,9 +145,12 @@ def file_table(sample: SampleFile, max_views: int) -> tuple[np.ndarray, np.ndarr
 
 def build_table(dataset: Path, entries: list[dict], max_views: int,
                 cache_dir: Path | None = None) -> PointTable:
-    """The table of these manifest entries, from the cache when it is current."""
+    """The table of these manifest entries (in the order of their file names, whatever the
+    order given: the cache key does not see it, and file_id indexes ``files``), from the cache
+    when it is current."""
+    entries = sorted(entries, key=lambda e: e["file"])
     key = hashlib.sha256(json.dumps(
-        [FEATURE_VERSION, max_views, sorted((e["file"], e["sha256"]) for e in entries)]).encode()
+        [FEATURE_VERSION, max_views, [(e["file"], e["sha256"]) for e in entries]]).encode()
     ).hexdigest()[:16]
     cache = Path(cache_dir) / f"table_{key}.pt" if cache_dir else None
     if cache is not None and cache.is_file():

@@ -230,12 +230,14 @@ def _phase_points(table: PointTable, phase: Phase, config: TrainConfig) -> tuple
     return torch.nonzero(_level_mask(table, phase.levels)).ravel(), accuracy_points
 
 
-def _resumable_part(config: TrainConfig) -> dict:
-    """What must match for a checkpoint to be continued (epoch counts may grow)."""
+def _resumable_part(config: TrainConfig, manifest: dict) -> dict:
+    """What must match for a checkpoint to be continued (epoch counts may grow): the
+    configuration, the dataset's content (a dataset regenerated at the same path is another
+    one) and the feature version the tables were computed with."""
     data = json.loads(json.dumps(dataclasses.asdict(config)))
     for name in ("phase1_epochs", "phase2_epochs", "out", "threads", "device"):
         data.pop(name)
-    return data
+    return {**data, "manifest_sha256": manifest_hash(manifest), "feature_version": FEATURE_VERSION}
 
 
 def write_rows_csv(path: Path, rows: list[dict]) -> None:
@@ -309,13 +311,19 @@ def train(config: TrainConfig, resume: bool = True, command: str = "") -> dict:
     del features
 
     state = {"phase": 0, "epoch": 0, "history": [], "best_score": -np.inf, "best_model": None,
-             "optimizer": None, "elapsed_s": 0.0, "config": _resumable_part(config)}
+             "optimizer": None, "elapsed_s": 0.0, "config": _resumable_part(config, manifest)}
     checkpoint = out / CHECKPOINT
     if resume and checkpoint.is_file():
-        stored = torch.load(checkpoint, map_location=device, weights_only=True)
+        try:
+            stored = torch.load(checkpoint, map_location=device, weights_only=True)
+        except Exception as error:  # torch raises many types for a damaged file
+            raise ValueError(f"{checkpoint} cannot be read ({type(error).__name__}); use --no-resume "
+                             "to start over") from None
         if stored["config"] != state["config"]:
-            raise ValueError(f"{checkpoint} belongs to another configuration; use another --out "
-                             "or --no-resume")
+            differing = sorted(k for k in set(stored["config"]) | set(state["config"])
+                               if stored["config"].get(k) != state["config"].get(k))
+            raise ValueError(f"{checkpoint} belongs to another configuration or dataset (differing: "
+                             f"{', '.join(differing)}); use another --out or --no-resume")
         state = stored
         net.load_state_dict(state["model"])
 

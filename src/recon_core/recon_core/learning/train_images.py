@@ -250,8 +250,12 @@ def pretrain_features(config: ImageTrainConfig, train_scenes: list[str], validat
         raise ValueError(f"feature_weights {path} does not exist")
     torch.manual_seed(config.seed)
     net = ib.ImageFeatureNet()
+    key = _pretraining_key(config, train_scenes, validation_scene)
     if path.is_file():
         stored = torch.load(path, weights_only=True)
+        if not config.feature_weights and stored["record"].get("key") != key:
+            raise ValueError(f"{path} was pretrained on other pre-flight images or settings; "
+                             "delete it to pretrain again, or name it as feature_weights to reuse it")
         net.load_state_dict(stored["state_dict"])
         return net, stored["record"]
     validation = load_preflight_scene(Path(config.dataset), validation_scene)
@@ -265,11 +269,26 @@ def pretrain_features(config: ImageTrainConfig, train_scenes: list[str], validat
               "scenes": train_scenes, "validation_scene": validation_scene,
               "final_train_loss": float(np.mean([h[0] for h in history[-50:]])) if history else None,
               "validation_top1_untrained": untrained, "validation_top1": trained,
-              "correspondences_per_pair": config.pretrain_pixels}
+              "correspondences_per_pair": config.pretrain_pixels, "key": key}
     partial = path.with_name(path.name + ".partial")
     torch.save({"state_dict": net.state_dict(), "record": record}, partial)
     partial.replace(path)
     return net, record
+
+
+def _pretraining_key(config: ImageTrainConfig, train_scenes: list[str], validation_scene: str) -> str:
+    """What a stage-1 network depends on: its settings, its scenes and their pre-flight images
+    and depths (a dataset regenerated at the same path is another one)."""
+    settings = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)
+                if f.name.startswith("pretrain_")}
+    digest = hashlib.sha256(json.dumps([settings, config.seed, sorted(train_scenes),
+                                        validation_scene]).encode())
+    for scene in sorted({*train_scenes, validation_scene}):
+        directory = preflight_dir(Path(config.dataset), scene)
+        for file in [directory / "views.json", *sorted((directory / "images").glob("*.png")),
+                     *sorted((directory / "depth").glob("*.npz"))]:
+            digest.update(file.name.encode() + file.read_bytes())
+    return digest.hexdigest()
 
 
 # --- stage 2: the branch --------------------------------------------------------------------

@@ -48,6 +48,7 @@ from recon_core.prediction.learned import (
     LearnedModelError,
     model_from_payload,
     read_payload,
+    require_finite,
     save_payload,
     view_slots,
 )
@@ -97,14 +98,21 @@ def image_tensor(rgb: np.ndarray) -> torch.Tensor:
 
 
 def feature_maps(net: ImageFeatureNet, images: list[np.ndarray], batch: int = 4) -> torch.Tensor:
-    """Feature maps (N, C, H/4, W/4) of N same-size RGB uint8 images, in inference mode."""
+    """Feature maps (N, C, H/4, W/4) of N same-size RGB uint8 images, in inference mode, run on
+    the network's device and kept on the CPU (where the pixel lookups run)."""
     net.eval()
+    device = next(net.parameters()).device
     maps = []
     with torch.inference_mode():
         for start in range(0, len(images), batch):
             chunk = torch.stack([image_tensor(image) for image in images[start:start + batch]])
-            maps.append(net(chunk))
+            maps.append(net(chunk.to(device)).cpu())
     return torch.cat(maps) if maps else torch.zeros(0, IMAGE_FEATURE_CHANNELS, 0, 0)
+
+
+def feature_map_bytes(count: int, width: int, height: int) -> int:
+    """Memory (bytes, float32) of ``count`` feature maps of ``width`` x ``height`` images."""
+    return count * IMAGE_FEATURE_CHANNELS * -(-height // FEATURE_STRIDE) * -(-width // FEATURE_STRIDE) * 4
 
 
 def sample_maps(maps: torch.Tensor, image_index: np.ndarray, uv: np.ndarray, width: int,
@@ -316,8 +324,10 @@ def load_image_weights(path, device: str = "cpu") -> LearnedImagesModel:
         features.load_state_dict(payload["image_features"]["state_dict"])
         branch = ImageBranch(ImageBranchConfig(**payload["image_branch"]["config"]))
         branch.load_state_dict(payload["image_branch"]["state_dict"])
-    except (KeyError, TypeError, RuntimeError) as error:
+    except (KeyError, TypeError, RuntimeError, ValueError) as error:
         raise LearnedModelError(f"{path} does not hold a usable image branch: {error}") from None
+    require_finite(features, path)
+    require_finite(branch, path)
     return LearnedImagesModel(spatial, features.to(device).eval(), branch.to(device).eval(),
                               dict(payload.get("training", {})))
 
@@ -408,6 +418,10 @@ class TokenCache:
     and the pre-flight images stay. Holds at most ``max_rows`` token rows (about 160 B each;
     then it starts over)."""
 
+    CHUNK_POINTS = 4096
+    """Points whose tokens are made at a time: bounds the memory of a large request (each
+    point's pixel lookups at up to max_views images, five samples each)."""
+
     def __init__(self, max_rows: int = 2_000_000):
         self.max_rows = max_rows
         self._rows: dict[bytes, np.ndarray] = {}
@@ -417,12 +431,13 @@ class TokenCache:
                preflight_views: ViewSet, preflight_maps: torch.Tensor, caster) -> PreflightTokens:
         keys = [p.tobytes() + n.tobytes() for p, n in zip(points, normals)]
         missing = [k for k, key in enumerate(keys) if key not in self._rows]
-        if missing:
-            chosen = np.asarray(missing)
+        for start in range(0, len(missing), self.CHUNK_POINTS):
+            part = missing[start:start + self.CHUNK_POINTS]
+            chosen = np.asarray(part)
             new = seen_tokens(preflight_maps, preflight_views, points[chosen], normals[chosen], caster,
                               model.preflight_max_range, model.branch.config.max_views)
             fresh = {keys[k]: new.tokens[new.indptr[local]:new.indptr[local + 1]]
-                     for local, k in enumerate(missing)}
+                     for local, k in enumerate(part)}
             if self._held + len(new.tokens) > self.max_rows:  # full: keep only what is asked now
                 self._rows = {key: self._rows[key] for key in keys if key in self._rows}
                 self._held = sum(len(r) for r in self._rows.values())

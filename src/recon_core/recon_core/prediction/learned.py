@@ -220,6 +220,8 @@ def read_payload(path: Path, expected_format: str, device: str = "cpu") -> dict:
         raise LearnedModelError(f"weights file {path} does not exist")
     try:
         payload = torch.load(path, map_location=device, weights_only=True)
+    except OSError as error:  # unreadable (permissions, a folder, a failing disk)
+        raise LearnedModelError(f"weights file {path} cannot be read: {error}") from None
     except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError) as error:
         first_line = str(error).strip().splitlines()[0] if str(error).strip() else ""
         raise LearnedModelError(f"weights file {path} is truncated, not a torch file, or holds "
@@ -257,7 +259,18 @@ def model_from_payload(payload: dict, path: Path, device: str = "cpu") -> Learne
         scales = {name: TargetScale(**payload["target_scales"][name]) for name in TARGETS}
     except (KeyError, TypeError, RuntimeError) as error:
         raise LearnedModelError(f"{path} does not hold a usable network: {error}") from None
+    require_finite(net, path)
     return LearnedModel(net.to(device).eval(), scales, dict(payload.get("training", {})))
+
+
+def require_finite(net: nn.Module, path) -> None:
+    """LearnedModelError when a weight or buffer is NaN or inf (a diverged run): such a
+    network answers NaN for every point."""
+    bad = [name for name, value in [*net.named_parameters(), *net.named_buffers()]
+           if value.is_floating_point() and not bool(torch.isfinite(value).all())]
+    if bad:
+        raise LearnedModelError(f"{path}: {len(bad)} tensors hold NaN or inf (first: {bad[0]}); "
+                                "the run that wrote it diverged")
 
 
 def load_weights(path: Path, device: str = "cpu") -> LearnedModel:
@@ -266,9 +279,18 @@ def load_weights(path: Path, device: str = "cpu") -> LearnedModel:
 
 
 def resolve_device(device: str) -> str:
-    """'auto' -> the GPU when there is one, else the CPU."""
+    """'auto' -> the GPU when there is one, else the CPU; ValueError for a device that is not
+    "cpu", "cuda" or "cuda:N", or a GPU this machine does not have (said as such, not later as
+    an unreadable weights file)."""
     if device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
+    kind, _, index = device.partition(":")
+    if device != "cpu" and not (kind == "cuda" and (not index or index.isdigit())):
+        raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {device!r}")
+    if kind == "cuda" and (not torch.cuda.is_available()
+                           or int(index or 0) >= torch.cuda.device_count()):
+        raise ValueError(f"device {device!r}: this machine has {torch.cuda.device_count()} CUDA "
+                         "device(s); use auto or cpu")
     return device
 
 

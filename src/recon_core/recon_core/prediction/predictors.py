@@ -65,6 +65,9 @@ class PredictorOptions:
             raise ValueError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
         if not (isinstance(self.batch_size, int) and self.batch_size >= 1):
             raise ValueError(f"batch_size must be an integer >= 1, got {self.batch_size!r}")
+        kind, colon, index = str(self.device).partition(":")
+        if self.device not in ("auto", "cpu", "cuda") and not (kind == "cuda" and colon and index.isdigit()):
+            raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {self.device!r}")
         if not (isinstance(self.threads, int) and self.threads >= 0):
             raise ValueError(f"threads must be an integer >= 0 (0 = torch's default), got "
                              f"{self.threads!r}")
@@ -155,8 +158,8 @@ class LearnedPredictor:
         from recon_core.prediction import learned
 
         options = options or PredictorOptions()
-        self.device = learned.resolve_device(options.device)
         try:
+            self.device = learned.resolve_device(options.device)
             model = learned.load_weights(Path(options.weights or SHIPPED_WEIGHTS),
                                          self.device)
             self.net = learned.cast_for_precision(
@@ -198,6 +201,11 @@ class _TorchThreads:
             self._torch.set_num_threads(self.threads)
 
 
+MAX_FEATURE_MAP_BYTES = 2 * 2**30
+"""Most memory the pre-flight images' feature maps may take (float32, a quarter of the image
+size each side): 80 images at 640 x 480 take 0.2 GB, at 4000 x 3000 7.7 GB."""
+
+
 @register_predictor("learned_images", "the paper's network with its image branch: completeness "
                                       "refined by the pre-flight images the server holds")
 class LearnedImagesPredictor:
@@ -217,11 +225,11 @@ class LearnedImagesPredictor:
         if options.target != "completeness":
             raise PredictionError(PredictionErrorCode.INVALID_REQUEST,
                                   f"learned_images predicts completeness only, not {options.target!r}")
-        self.device = learned.resolve_device(options.device)
         try:
+            self.device = learned.resolve_device(options.device)
             self.model = image_branch.load_image_weights(
                 Path(options.image_weights or SHIPPED_IMAGE_WEIGHTS), self.device)
-        except learned.LearnedModelError as error:
+        except (learned.LearnedModelError, ValueError) as error:
             raise PredictionError(PredictionErrorCode.MODEL_UNAVAILABLE,
                                   f"learned_images: {error}") from None
         self._threads = _TorchThreads(torch, options.threads)
@@ -236,6 +244,14 @@ class LearnedImagesPredictor:
                                   "learned_images needs pre-flight images, and none were given "
                                   "(recon_predictor and view_planner: preflight_dir)")
         self._threads.apply()
+        camera = preflight.views.camera
+        held = self._image_branch.feature_map_bytes(len(preflight.images), camera.width, camera.height)
+        if held > MAX_FEATURE_MAP_BYTES:
+            raise PredictionError(PredictionErrorCode.TOO_LARGE,
+                                  f"the feature maps of {len(preflight.images)} pre-flight images of "
+                                  f"{camera.width} x {camera.height} would take {held / 2**30:.1f} GiB "
+                                  f"(limit {MAX_FEATURE_MAP_BYTES / 2**30:.0f} GiB): give fewer or "
+                                  "smaller images (the network was trained at 640 x 480)")
         with self._lock:
             if self._bound[0] is not preflight or self._bound[1] is not caster:  # new images or proxy
                 self._maps = self._feature_maps(preflight.images)
