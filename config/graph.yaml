@@ -35,6 +35,8 @@
     max_altitude: 120.0
     min_distance_to_proxy: 8.0
     speed: 8.0
+    # The bridge's max_items below: plans stay within one mission.
+    max_mission_items: 6000
 
 /mission_bridge:
   ros__parameters:

@@ -283,7 +283,7 @@ def test_plan_predict_and_fly_every_photo_position(graph, planned):
     plan, plan_feedback = planned
     views = viewpoints_from_msg(plan.viewpoints)
     assert len(views) >= 20
-    assert len(plan.path.poses) == len(views) + 2  # home, views, home
+    assert len(plan.path.poses) == len(views) + 4  # home, straight up, views, back above home, home
     assert plan.mean_reconstructability > 0 and plan.planning_time_s > 0
     assert plan_feedback and plan_feedback[-1].num_views == len(views)
     assert plan_feedback[-1].mean_reconstructability == pytest.approx(plan.mean_reconstructability)

@@ -139,16 +139,35 @@ def test_the_learned_predictor_plans_with_the_weights_file_it_is_given(isolated_
 
 @pytest.mark.timeout(120)
 def test_planner_parameters_from_the_parameters_file_reach_the_planner(isolated_ros, tmp_path):
-    """`planner_parameters` (config/view_planner.yaml) set a planner's defaults: a bad value
-    there is what the goal's plan refuses, by name."""
+    """`planner_parameters` (config/view_planner.yaml) set a planner's defaults: the grid's
+    altitude there is the altitude of the plan a goal gets (the node's default is 60 m)."""
     from recon_interfaces.action import PlanAcquisition
 
     params = tmp_path / "view_planner.yaml"
     params.write_text("/view_planner:\n  ros__parameters:\n    planner_parameters: |\n"
-                      "      smith2018: {max_sweeps: -1}\n")
-    answer = _plan_once(isolated_ros, tmp_path, {}, params, planner="smith2018", predictor="smith")
-    assert answer.error_code == PlanAcquisition.Result.INVALID_REQUEST, answer.message
-    assert "max_sweeps" in answer.message, answer.message
+                      "      oblique: {flight_altitude: 35.0}\n")
+    answer = _plan_once(isolated_ros, tmp_path, {}, params, planner="oblique", predictor="smith")
+    assert answer.error_code == PlanAcquisition.Result.OK, answer.message
+    heights = [pose.pose.position.z for pose in answer.path.poses]
+    assert 34.0 < max(heights) < 36.0, max(heights)
+
+
+@pytest.mark.parametrize("text, words", [("smith2018: {max_sweeps: -1}", "max_sweeps"),
+                                         ("smith2018: {sweeps: 1}", "unknown parameter 'sweeps'"),
+                                         ("smith2019: {max_sweeps: 1}", "names planner 'smith2019'")])
+def test_bad_planner_parameters_stop_the_node_at_start_with_the_reason(isolated_ros, tmp_path, text,
+                                                                       words):
+    """A bad value, a misspelt name or an unknown planner in `planner_parameters` is refused
+    when the node starts, not by the first goal that meets it (or silently ignored)."""
+    params = tmp_path / "view_planner.yaml"
+    params.write_text(f"/view_planner:\n  ros__parameters:\n    planner_parameters: |\n      {text}\n")
+    node = NodeProcess("view_planner_node.node", tmp_path / "node.log", params_file=params)
+    try:
+        node.process.wait(60)
+    finally:
+        node.stop()
+    assert node.process.returncode != 0
+    assert "view_planner: planner_parameters: " in node.output() and words in node.output(), node.output()
 
 
 @pytest.mark.parametrize("module", ["view_planner_node.node", "recon_predictor_node.node"])

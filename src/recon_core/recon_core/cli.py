@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recon_core.errors import PlanningError, PredictionError
+from recon_core.errors import PlanningError, PlanningErrorCode, PredictionError
 from recon_core.geometry.camera import CAMERA_PRESETS
 from recon_core.geometry.meshes import SceneLoadError, load_scene
 from recon_core.geometry.sampling import sample_surface
@@ -100,13 +100,20 @@ def cmd_plan(args: argparse.Namespace) -> int:
     from recon_core.planning.constraints import FlightConstraints, geofence_from_geojson
     from recon_core.planning.oblique import ObliqueGridConfig
     from recon_core.planning.parameters import parse_assignments, parse_parameters_text
+    from recon_core.planning.pipeline import validate_request
     from recon_core.planning.tour import TourConfig
 
     parameters = {}
-    if args.params_file is not None:
-        parameters.update(parse_parameters_text(args.params_file.read_text(encoding="utf-8")))
-    parameters.update(parse_assignments(args.param))
-    scene = load_scene(args.proxy, crop=args.crop, crop_size=args.crop_size, epsg=args.epsg)
+    try:
+        if args.params_file is not None:
+            parameters.update(parse_parameters_text(args.params_file.read_text(encoding="utf-8")))
+        parameters.update(parse_assignments(args.param))
+    except ValueError as error:
+        raise PlanningError(PlanningErrorCode.INVALID_REQUEST, str(error)) from None
+    try:
+        scene = load_scene(args.proxy, crop=args.crop, crop_size=args.crop_size, epsg=args.epsg)
+    except SceneLoadError as error:  # as view_planner answers an unusable /proxy/mesh
+        raise PlanningError(PlanningErrorCode.NO_PROXY, str(error)) from None
     camera = CameraModel.from_hfov(args.image_width, args.image_height, args.hfov)
     if args.camera:
         camera = camera_preset(args.camera).model()
@@ -126,6 +133,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
                                follow_terrain=args.agl),
         parameters=parameters, home=None if args.home is None else np.asarray(args.home),
         tour=TourConfig(time_limit_s=args.tour_time))
+    validate_request(request)  # names and parameters, before the sampling and the predictor load
     samples = sample_surface(scene.mesh, args.spacing, seed=args.seed)
     preflight = None
     if args.preflight_dir is not None:
@@ -144,7 +152,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
              "path_length_m": result.path_length_m, "flight_time_s": result.flight_time_s,
              "planning_time_s": result.planning_time_s, "points_scored": result.points_scored,
              "mean_reconstructability": result.mean_reconstructability,
-             "p10_reconstructability": result.p10_reconstructability}
+             "p10_reconstructability": result.p10_reconstructability,
+             "covered_fraction": result.covered_fraction}
     # Written next to the destination and moved in whole: no partial output looks complete.
     args.out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{args.out.name}.", dir=args.out.parent))
@@ -166,7 +175,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
         shutil.rmtree(staging, ignore_errors=True)
     print(f"{args.planner}: {len(result.views)} views, {result.path_length_m:.0f} m, "
           f"~{result.flight_time_s / 60:.1f} min, mean {args.predictor} "
-          f"{stats['mean_reconstructability']:.2f}, p10 {stats['p10_reconstructability']:.2f}"
+          f"{stats['mean_reconstructability']:.2f}, p10 {stats['p10_reconstructability']:.2f}, "
+          f"{100 * (result.covered_fraction or 0.0):.0f} % of the sample points seen from two views"
           f" -> {args.out}")
     for name, path in written.items():
         print(f"  {name:6s} {args.out / path.relative_to(staging)}")
@@ -359,6 +369,9 @@ def cmd_eval_predictor(args: argparse.Namespace) -> int:
         images = "" if rho["learned_images"] is None else f", learned_images {rho['learned_images']:.3f}"
         print(f"{target}: {mean['n_rows']} rows, mean Spearman learned {rho['learned']:.3f}{images}, "
               f"smith {rho['smith']:.3f}, visible_count {rho['visible_count']:.3f}")
+    if result["image_weights"] is None:
+        print("learned_images: not evaluated; name the image branch trained on these weights with "
+              "--image-weights" if args.weights else "learned_images: not evaluated; no image branch ships")
     print(f"-> {args.out}, {args.out.with_suffix('.md')}, {args.out.with_suffix('.png')}, {error_map}")
     return 0
 
@@ -374,24 +387,34 @@ def cmd_eval_planner(args: argparse.Namespace) -> int:
     config.sim.image_width, config.sim.image_height = args.image_width, args.image_height
     report = evaluate_planners(config, args.out)
     for run in report["runs"]:
-        print(f"{run['planner']:10s} {run['predictor']:14s} {run['images']:5d} images "
-              f"({run['unsafe_views']} unsafe views, {run['unsafe_legs']} unsafe legs not flown)  "
+        if "error" in run:
+            print(f"{run['planner']:10s} {run['predictor']:14s} no plan: error {run['error']['code']}: "
+                  f"{run['error']['message']}")
+            continue
+        print(f"{run['planner']:10s} {run['predictor']:14s} {run['images']:5d} images flown "
+              f"({run['unsafe_views']} unsafe views left out, {run['unsafe_legs']} unsafe legs)  "
               f"P {run['precision']:.3f}  R {run['recall']:.3f}  F {run['f_score']:.3f}")
-    print(f"-> {args.out / 'eval.json'}, {args.out / 'report.md'}, {args.out / 'completeness_maps.png'}")
-    return 0
+    print(f"-> {args.out / 'eval.json'}, {args.out / 'report.md'}, "
+          f"{args.out / 'completeness_maps.png'}, {args.out / 'accuracy_maps.png'}")
+    return 1 if any("error" in run for run in report["runs"]) else 0
 
 
 def planner_assignments(assignments: list[str]) -> dict[str, dict]:
-    """``["smith2018.max_sweeps=0", ...]`` -> ``{"smith2018": {"max_sweeps": 0}}``."""
+    """``["smith2018.max_sweeps=0", ...]`` -> ``{"smith2018": {"max_sweeps": 0}}``
+    (INVALID_REQUEST when one is not PLANNER.NAME=VALUE)."""
     from recon_core.planning.parameters import parse_assignments
 
     by_planner: dict[str, list[str]] = {}
     for item in assignments:
         planner, dot, rest = item.partition(".")
         if not dot or not planner:
-            raise ValueError(f"--param {item!r} is not PLANNER.NAME=VALUE")
+            raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
+                                f"--param {item!r} is not PLANNER.NAME=VALUE")
         by_planner.setdefault(planner, []).append(rest)
-    return {planner: parse_assignments(items) for planner, items in by_planner.items()}
+    try:
+        return {planner: parse_assignments(items) for planner, items in by_planner.items()}
+    except ValueError as error:
+        raise PlanningError(PlanningErrorCode.INVALID_REQUEST, str(error)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -434,10 +457,12 @@ def build_parser() -> argparse.ArgumentParser:
             f"  {e.name}:\n" + "\n".join(f"    {line}" for line in describe(e.config_type))
             for e in PLANNERS.values()))
     add_scene_arguments(plan)
-    plan.add_argument("--planner", default="oblique", choices=sorted(PLANNERS),
+    # Names are checked by the planning core, which answers with the code a goal would get.
+    plan.add_argument("--planner", default="oblique",
                       help="; ".join(f"{e.name}: {e.description}" for e in PLANNERS.values()))
-    plan.add_argument("--predictor", default="smith", choices=sorted(PREDICTORS),
-                      help="scores the plan (and guides planners that use one)")
+    plan.add_argument("--predictor", default="smith",
+                      help=f"one of {', '.join(sorted(PREDICTORS))}: scores the plan (and guides "
+                           "planners that use one)")
     plan.add_argument("--weights", type=Path, default=None,
                       help="weights file of the learned predictor (default: the shipped one)")
     plan.add_argument("--image-weights", type=Path, default=None,
@@ -592,7 +617,8 @@ def build_parser() -> argparse.ArgumentParser:
     eval_planner.add_argument("--param", action="append", default=[], metavar="PLANNER.NAME=VALUE",
                               help="a planner parameter, e.g. smith2018.max_sweeps=0 (repeatable)")
     eval_planner.add_argument("--out", type=Path, required=True,
-                              help="folder: eval.json, report.md, completeness_maps.png, runs/")
+                              help="folder: eval.json, report.md, completeness_maps.png, "
+                                   "accuracy_maps.png, runs/ (exit status 1 when a run found no plan)")
     eval_planner.set_defaults(run=cmd_eval_planner)
 
     bag = commands.add_parser("bag", help="rosbag2 bags (MCAP / SQLite) recorded by ROS 2 or the graph")

@@ -82,9 +82,9 @@ def test_plan_writes_every_export_of_a_safe_plan(tmp_path):
 def test_plan_reports_bad_input(tmp_path):
     trimesh.creation.box((10, 10, 10)).export(tmp_path / "box.ply")
     done = run_cli("plan", "--proxy", tmp_path / "box.ply", "--planner", "nope", "--out", tmp_path / "o")
-    assert done.returncode == 2 and "invalid choice: 'nope'" in done.stderr
+    assert done.returncode == 2 and "error UNKNOWN_PLANNER: unknown planner 'nope'" in done.stderr
     done = run_cli("plan", "--proxy", tmp_path / "missing.ply", "--out", tmp_path / "o")
-    assert done.returncode == 2 and "missing.ply" in done.stderr
+    assert done.returncode == 2 and "error NO_PROXY: " in done.stderr and "missing.ply" in done.stderr
     done = run_cli("plan", "--proxy", tmp_path / "box.ply", "--min-altitude", 100, "--max-altitude", 50,
                    "--out", tmp_path / "o")
     assert done.returncode == 2 and "altitude band" in done.stderr

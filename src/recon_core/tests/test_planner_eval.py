@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from recon_core.errors import PlanningError
 from recon_core.geometry.camera import CameraModel, ViewSet
 from recon_core.geometry.frames import gimbal_to_optical
 from recon_core.planning.constraints import FlightConstraints, SafetyChecker
@@ -37,31 +38,35 @@ def test_views_and_legs_the_true_scene_blocks_are_counted():
 
 
 def test_the_flown_tour_leaves_out_the_unsafe_views():
-    """Home, three views in a square's corners, home: without the middle view the tour cuts
-    the corner, and one photo stop fewer is counted."""
-    path = np.array([[0.0, 0, 0], [0, 10, 0], [10, 10, 0], [10, 0, 0], [0, 0, 0]])
-    length, time_s = planner_eval.flown_tour(path, np.array([False, True, False]), speed_m_s=2.0,
-                                             photo_time_s=3.0)
-    assert length == pytest.approx(20.0 + np.hypot(10.0, 10.0))
+    """Three views at 10 m in a square's corners, home on the ground in the fourth: without
+    the middle view the tour cuts the corner, and one photo stop fewer is counted. The climb
+    from the ground and the descent to it are flown (and counted) straight up and down."""
+    views = np.array([[0.0, 10, 10], [10, 10, 10], [10, 0, 10]])
+    home = np.zeros(3)
+    length, time_s = planner_eval.flown_tour(views, home, np.array([False, True, False]),
+                                             speed_m_s=2.0, photo_time_s=3.0)
+    assert length == pytest.approx(10.0 + 10.0 + np.hypot(10.0, 10.0) + 10.0 + 10.0)
     assert time_s == pytest.approx(length / 2.0 + 2 * 3.0)
-    assert planner_eval.flown_tour(path, np.zeros(3, bool), 2.0, 3.0) == pytest.approx((40.0, 29.0))
+    assert planner_eval.flown_tour(views, home, np.zeros(3, bool), 2.0, 3.0) == pytest.approx(
+        (60.0, 39.0))
 
 
 def test_bad_requests_are_refused_before_any_work(tmp_path):
-    with pytest.raises(ValueError, match="unknown planner"):
-        planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), planners=("nope",))
-    with pytest.raises(ValueError, match="unknown predictor"):
-        planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), predictors=("nope",))
+    for fields, code in ((dict(planners=("nope",)), "UNKNOWN_PLANNER"),
+                         (dict(predictors=("nope",)), "UNKNOWN_PREDICTOR"),
+                         (dict(max_images=-1), "INVALID_REQUEST"),
+                         (dict(planners=("smith2018",), planner_parameters={"smith2018": {"nope": 1}}),
+                          "INVALID_REQUEST")):
+        with pytest.raises(PlanningError) as refused:  # the codes a planning goal would get
+            planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), **fields)
+        assert refused.value.code.name == code, (fields, refused.value.message)
     with pytest.raises(ValueError, match="planning time limit"):
         planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), planning_time_s=-1.0)
     with pytest.raises(ValueError, match="grid overlap"):
         planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), grid_overlap=1.0)
     with pytest.raises(ValueError, match="neither a CityJSON file"):
         planner_eval.scene_spec("volcano_1")
-    with pytest.raises(ValueError, match="unknown parameter 'nope'"):
-        planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), planners=("smith2018",),
-                                       planner_parameters={"smith2018": {"nope": 1}})
-    with pytest.raises(ValueError, match="does not run"):
+    with pytest.raises(PlanningError, match="does not run"):
         planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), planners=("smith2018",),
                                        planner_parameters={"iterative": {"seed": 1}})
     config = planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), planners=("smith2018",),
@@ -73,14 +78,29 @@ def test_bad_requests_are_refused_before_any_work(tmp_path):
     done = subprocess.run([sys.executable, "-m", "recon_core.cli", "eval", "planner", "--scene",
                            "residential_0", "--planners", "nope", "--out", str(out)],
                           capture_output=True, text=True, timeout=120)
-    assert done.returncode == 2 and "unknown planner" in done.stderr
+    assert done.returncode == 2 and "error UNKNOWN_PLANNER: unknown planner" in done.stderr
     assert not out.exists()
     done = subprocess.run([sys.executable, "-m", "recon_core.cli", "eval", "planner", "--scene",
                            "residential_0", "--planners", "smith2018", "--param",
                            "smith2018.max_sweeps=-1", "--out", str(out)],
                           capture_output=True, text=True, timeout=120)
-    assert done.returncode == 2 and "max_sweeps" in done.stderr
+    assert done.returncode == 2 and "error INVALID_REQUEST: " in done.stderr and "max_sweeps" in done.stderr
     assert not out.exists()
+
+
+def test_a_run_the_planner_finds_no_plan_for_is_reported_with_its_code(tmp_path):
+    """One image cannot see a point from two views: that run is NO_FEASIBLE_PLAN, reported
+    in the table, with no run folder that a rerun would take as done; the other runs go on."""
+    config = planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), planners=("smith2018",),
+                                            max_images=1, sample_spacing=4.0)
+    proxy = trimesh.util.concatenate([trimesh.creation.box((40, 40, 1)),
+                                      trimesh.creation.box((8, 8, 12)).apply_translation([0, 0, 6])])
+    run = planner_eval.run_one(tmp_path, config, None, proxy, None, "smith2018", "smith")
+    assert run["error"]["code"] == "NO_FEASIBLE_PLAN" and "two views" in run["error"]["message"]
+    assert not (tmp_path / "runs").exists()
+    table = planner_eval.report_markdown({"scene": "x", "proxy": "box", "threshold_m": 0.4,
+                                          "runs": [run]})
+    assert f"| smith2018 | smith | no plan: NO_FEASIBLE_PLAN, {run['error']['message']} |" in table
 
 
 @pytest.mark.slow

@@ -119,6 +119,27 @@ def test_planner_improves_on_its_start_within_budget_and_safely(small, planner):
                                          small.caster, make_predictor("smith"))
     engine_values.add([Pose(p, r) for p, r in zip(result.views.positions, result.views.rotations)])
     np.testing.assert_allclose(result.values, engine_values.from_scratch(), rtol=1e-9)
+    covered = np.mean(engine_values.views_per_point() >= 2)
+    assert 0.0 < covered < 1.0 and result.covered_fraction == pytest.approx(covered)
+
+
+@pytest.mark.parametrize("planner", ["smith2018", "zhou2020", "iterative"])
+def test_feedback_comes_from_inside_the_long_steps(small, planner, monkeypatch):
+    """With no least period between reports, zhou2020's elimination reports as its view count
+    falls, and smith2018 and iterative report between the views they adjust: a client is not
+    left waiting for the end of a step that takes minutes on a large scene."""
+    from recon_core.planning import pipeline
+
+    constraints = FlightConstraints(min_altitude=5.0, max_altitude=80.0, max_images=25)
+    _, quiet = plan(small, planner, constraints)
+    monkeypatch.setattr(pipeline, "FEEDBACK_PERIOD_S", 0.0)
+    result, reports = plan(small, planner, constraints)
+    assert len(reports) > len(quiet) + 5, (len(quiet), len(reports))
+    assert [r[0] for r in reports] == sorted(r[0] for r in reports)
+    if planner == "zhou2020":
+        counts = [r[1] for r in reports if r[0] == 2]
+        assert counts == sorted(counts, reverse=True) and len(set(counts)) > 5
+        assert counts[0] > counts[-1] == len(result.views)
 
 
 def test_iterative_beats_smith_at_equal_budget(small):
@@ -471,14 +492,25 @@ def test_parameters_are_typed_documented_and_validated():
     (dict(max_flight_time_s=5.0), PlanningErrorCode.NO_FEASIBLE_PLAN, "flight time"),
     (dict(max_images=1), PlanningErrorCode.NO_FEASIBLE_PLAN, "no sample point from two views"),
 ])
-def test_bad_requests_get_clear_codes(small, change, code, words):
+@pytest.mark.parametrize("planner", ["smith2018", "zhou2020", "iterative"])
+def test_bad_requests_get_clear_codes(small, planner, change, code, words):
+    change = dict(change)
     constraints = FlightConstraints(min_altitude=5.0, max_altitude=80.0,
                                     geofence=change.pop("geofence", []),
                                     max_flight_time_s=change.pop("max_flight_time_s", 0.0),
                                     max_images=change.pop("max_images", 0))
-    request = PlanRequest(camera=CAMERA, planner="smith2018", constraints=constraints,
-                          parameters={**FAST["smith2018"], **change.pop("parameters", {})},
-                          **change)
+    parameters = change.pop("parameters", {})
+    if "max_sweeps" in parameters and planner != "smith2018":  # the same fault in its own terms
+        parameters = {"zhou2020": {"init_spacing": -1.0}, "iterative": {"max_iterations": -1}}[planner]
+        words = next(iter(parameters))
+    if planner == "zhou2020" and words == "no sample point from two views":
+        # Its min-max rule also removes views that change no point's value (one view alone
+        # triangulates nothing), so a budget too small leaves it nothing to propose.
+        words = "no viewpoints"
+    elif planner == "zhou2020" and "flight time" in words:
+        words = ""  # what it runs out of first varies (the code is what is asked)
+    request = PlanRequest(camera=CAMERA, planner=planner, constraints=constraints,
+                          parameters={**FAST[planner], **parameters}, **change)
     with pytest.raises(PlanningError) as caught:
         plan_acquisition(small, request)
     assert caught.value.code == code

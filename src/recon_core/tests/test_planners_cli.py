@@ -58,21 +58,27 @@ def test_plan_with_a_missing_weights_file_names_it_and_writes_nothing(tmp_path):
 def test_plan_bad_parameters_fail_cleanly_and_write_nothing(tmp_path):
     write_scene(tmp_path / "proxy.ply")
     out = tmp_path / "plan"
-    for extra, words in ((["--param", "nope=1"], "unknown parameter 'nope'"),
-                         (["--param", "max_sweeps=lots"], "must be an integer"),
-                         (["--param", "oops"], "name=value"),
-                         (["--param", "max_sweeps=[1"], "not valid YAML"),
-                         (["--predictor", "nope"], "invalid choice")):
+    (tmp_path / "empty.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nelement face 0\n"
+                                        "property list uchar int vertex_indices\nend_header\n")
+    # The codes a PlanAcquisition goal would get, named as the action's result names them.
+    for extra, code, words in ((["--param", "nope=1"], "INVALID_REQUEST", "unknown parameter 'nope'"),
+                               (["--param", "max_sweeps=lots"], "INVALID_REQUEST", "must be an integer"),
+                               (["--param", "oops"], "INVALID_REQUEST", "name=value"),
+                               (["--param", "max_sweeps=[1"], "INVALID_REQUEST", "not valid YAML"),
+                               (["--predictor", "nope"], "UNKNOWN_PREDICTOR", "'nope'"),
+                               (["--planner", "nope"], "UNKNOWN_PLANNER", "'nope'"),
+                               (["--proxy", tmp_path / "empty.ply"], "NO_PROXY", "empty.ply")):
         done = run_cli("plan", "--proxy", tmp_path / "proxy.ply", "--planner", "smith2018",
                        "--spacing", 6, *extra, "--out", out)
         assert done.returncode == 2, (extra, done.stderr)
-        assert words in done.stderr, (extra, done.stderr)
+        assert f"recon plan: error {code}: " in done.stderr and words in done.stderr, (extra, done.stderr)
         assert not out.exists()
     done = run_cli("plan", "--proxy", tmp_path / "proxy.ply", "--planner", "smith2018",
                    "--spacing", 6, "--max-flight-time", 3, "--param", "max_sweeps=0",
                    "--out", out)
     assert done.returncode == 2 and "error NO_FEASIBLE_PLAN" in done.stderr and "flight time" in done.stderr
-    assert not out.exists() and list(tmp_path.iterdir()) == [tmp_path / "proxy.ply"]
+    assert not out.exists() and sorted(tmp_path.iterdir()) == [tmp_path / "empty.ply",
+                                                               tmp_path / "proxy.ply"]
 
 
 def test_plan_that_fails_while_writing_leaves_nothing_that_looks_complete(tmp_path):

@@ -12,7 +12,12 @@ from recon_core.errors import PlanningError, PlanningErrorCode
 from recon_core.geometry.camera import CameraModel, ViewSet
 from recon_core.geometry.frames import gimbal_to_optical, look_at, optical_to_gimbal
 from recon_core.planning import PLANNERS, PlanningContext, PlanRequest, Progress, plan_acquisition
-from recon_core.planning.constraints import FlightConstraints, SafetyChecker, polygon_from_flat
+from recon_core.planning.constraints import (
+    FlightConstraints,
+    SafetyChecker,
+    flown_path,
+    polygon_from_flat,
+)
 from recon_core.planning.oblique import ObliqueGridConfig, grid_stations, plan_oblique_grid
 from recon_core.planning.pipeline import PlannerEntry, register_planner
 from recon_core.planning.tour import TourConfig, order_viewpoints, tour_length
@@ -238,7 +243,13 @@ def test_safety_checker_without_fence_and_clearance_threshold(checker):
 # --- tour ---------------------------------------------------------------------------------
 
 def closed_length(home, positions, order):
+    """The closed tour's length, what the tour solver minimises."""
     return tour_length(np.vstack([home, positions[order], home]))
+
+
+def flown_length(home, positions, order):
+    """The length flown in that order (the climb and the descent straight up and down)."""
+    return tour_length(flown_path(positions[order], home))
 
 
 def test_tour_visits_every_station_once_and_beats_the_input_order():
@@ -325,13 +336,18 @@ def test_plan_acquisition_oblique_returns_only_safe_views(scene):
         return sorted(map(tuple, np.round(np.hstack([views.positions,
                                                      views.rotations.reshape(-1, 9)]), 6)))
     assert keys(result.views) == keys(proposal.subset(np.nonzero(~outside)[0]))
-    np.testing.assert_allclose(result.path[0], req.home)
-    np.testing.assert_allclose(result.path[-1], req.home)
-    np.testing.assert_allclose(result.path[1:-1], result.views.positions)
+    # The path as the bridge flies it: straight up from home to the first view's altitude,
+    # the views, back above home at the last one's, and down.
+    home, first, last = np.asarray(req.home), result.views.positions[0], result.views.positions[-1]
+    np.testing.assert_allclose(result.path[0], home)
+    np.testing.assert_allclose(result.path[1], [home[0], home[1], first[2]])
+    np.testing.assert_allclose(result.path[2:-2], result.views.positions)
+    np.testing.assert_allclose(result.path[-2], [home[0], home[1], last[2]])
+    np.testing.assert_allclose(result.path[-1], home)
     length = np.linalg.norm(np.diff(result.path, axis=0), axis=1).sum()
     assert result.path_length_m == pytest.approx(length)
     assert result.flight_time_s == pytest.approx(length / 8.0 + 2.0 * len(result.views))
-    naive = tour_length(np.vstack([req.home, proposal.positions[~outside], req.home]))
+    naive = tour_length(flown_path(proposal.positions[~outside], home))
     assert result.path_length_m <= naive + 1e-3
 
 
@@ -412,8 +428,8 @@ def test_registry_custom_planner_is_filtered_and_ordered(scene, monkeypatch):
     for view_pos, rot in zip(result.views.positions, result.views.rotations):
         np.testing.assert_allclose(rot, look_at(view_pos, [0, 0, 0]))
     safe = positions[[0, 2, 3]]
-    lengths = [closed_length(req.home, safe, list(p)) for p in itertools.permutations(range(3))]
-    assert closed_length(req.home, safe, [0, 1, 2]) > min(lengths) + 10.0
+    lengths = [flown_length(req.home, safe, list(p)) for p in itertools.permutations(range(3))]
+    assert flown_length(req.home, safe, [0, 1, 2]) > min(lengths) + 10.0
     assert result.path_length_m == pytest.approx(min(lengths), abs=0.01)
     req.planner = "broken"
     with pytest.raises(PlanningError) as caught:

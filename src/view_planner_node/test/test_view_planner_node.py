@@ -119,13 +119,13 @@ def goal(planner, **fields):
 def test_every_planner_runs_through_the_action(graph, planner, parameters):
     result, feedback, _ = send(graph, goal(planner, max_images=20, parameters_yaml=parameters))
     assert result.error_code == 0, result.message
-    assert 0 < len(result.path.poses) - 2 <= 20  # home, the views, home
+    assert 0 < len(result.path.poses) - 4 <= 20  # home, straight up, the views, above home, home
     assert len(feedback) >= 2
     iterations = [f.iteration for f in feedback]
     assert iterations == sorted(iterations)
     assert feedback[-1].mean_reconstructability == pytest.approx(result.mean_reconstructability)
     assert feedback[-1].p10_reconstructability == pytest.approx(result.p10_reconstructability)
-    assert feedback[-1].num_views == len(result.path.poses) - 2
+    assert feedback[-1].num_views == len(result.path.poses) - 4
     assert result.mean_reconstructability > 0 and result.flight_time_s > 0
 
 
@@ -179,3 +179,24 @@ def test_unusable_proxies_are_refused_and_the_node_stays_up():
         wait_until(lambda: planner.planning_context is not None)
         result, _, _ = send(action, goal("oblique", parameters_yaml="{flight_altitude: 30.0}"))
         assert result.error_code == PlanAcquisition.Result.OK, result.message
+
+
+def test_plans_stay_within_the_missions_the_bridge_accepts():
+    """max_mission_items (the bridge's max_items) of 50: 15 viewpoints at 3 items each, with
+    the take-off, the speed, ArduPilot's home and the return. An optimising planner plans
+    within it even when the goal gives no budget; the oblique grid, which does not plan to a
+    budget, is refused with the reason instead of being returned for the bridge to refuse."""
+    with running_planner("sample_spacing:=5.0", "max_mission_items:=50") as (planner, client, action):
+        assert planner.max_mission_views == 15
+        mesh = trimesh.util.concatenate([
+            trimesh.creation.box((80, 80, 1)).apply_translation([0, 0, 0.5]),
+            trimesh.creation.box((14, 14, 24)).apply_translation([-12, 0, 13])])
+        client.create_publisher(ProxyMesh, "/proxy/mesh", LATCHED).publish(fill_mesh(ProxyMesh(), mesh))
+        wait_until(lambda: planner.planning_context is not None)
+        result, _, _ = send(action, goal("smith2018",
+                                         parameters_yaml="{evaluations_per_view: 6, max_sweeps: 1}"))
+        assert result.error_code == PlanAcquisition.Result.OK, result.message
+        assert 0 < len(result.viewpoints.positions) // 3 <= 15  # 30 views without the cap
+        result, _, _ = send(action, goal("oblique", parameters_yaml="{flight_altitude: 30.0}"))
+        assert result.error_code == PlanAcquisition.Result.NO_FEASIBLE_PLAN, result.message
+        assert "max_mission_items" in result.message and "15 views" in result.message

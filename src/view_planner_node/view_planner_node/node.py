@@ -36,6 +36,7 @@ from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import Image
 
 from recon_core.errors import PlanningError, PlanningErrorCode
+from recon_core.flight.mission import ITEMS_PER_VIEWPOINT, MissionLimits, mission_item_count
 from recon_core.geometry.camera import CameraModel, ViewSet
 from recon_core.geometry.sampling import SamplePoints as CoreSamples
 from recon_core.geometry.sampling import sample_surface
@@ -52,12 +53,18 @@ from recon_core.planning import PlanningContext, PlanRequest, Progress, plan_acq
 from recon_core.planning.constraints import FlightConstraints, polygon_from_flat
 from recon_core.planning.oblique import ObliqueGridConfig
 from recon_core.planning.parameters import parse_parameters_text
-from recon_core.planning.pipeline import PLANNERS, score_views, validate_request
+from recon_core.planning.pipeline import (
+    PLANNERS,
+    check_planner_defaults,
+    score_views,
+    validate_request,
+)
 from recon_core.planning.tour import TourConfig
 from recon_core.prediction.inflight_images import InflightImages
 from recon_core.prediction.predictors import (
     IMAGE_PREDICTORS,
     PREDICTOR_OPTION_PARAMETERS,
+    PREDICTORS,
     options_from_parameters,
 )
 from recon_interfaces.action import PlanAcquisition, ReplanMission
@@ -79,6 +86,8 @@ def _or_default(value, default):
 
 
 PARAMETER_DESCRIPTIONS = {
+    "max_mission_items": "the bridge's max_items: optimising planners plan within the views it "
+                         "allows, and a plan needing more is refused (0 = no limit)",
     "default_predictor": "predictor for requests that leave theirs empty",
     "flight_altitude": "default oblique grid altitude (m)",
     "front_overlap": "default forward overlap (0..1)",
@@ -120,8 +129,12 @@ class ViewPlannerNode(Node):
         self.default_predictor = p("default_predictor", "smith").value
         try:
             self.planner_defaults = parse_parameters_text(p("planner_parameters", "").value)
+            check_planner_defaults(self.planner_defaults)
         except ValueError as error:
             raise SystemExit(f"view_planner: planner_parameters: {error}") from None
+        if self.default_predictor not in PREDICTORS:
+            raise SystemExit(f"view_planner: default_predictor {self.default_predictor!r} is not "
+                             f"registered; registered: {sorted(PREDICTORS)}")
         self.default_camera = CameraModel.from_hfov(p("image_width", 800).value,
                                                     p("image_height", 600).value,
                                                     p("hfov_deg", 70.0).value)
@@ -136,6 +149,10 @@ class ViewPlannerNode(Node):
         self.tour = TourConfig(time_limit_s=p("tour_time_limit_s", 0.8).value)
         self.geofence = polygon_from_flat(p("geofence", [0.0]).value)
         self.proxy_wait_s = p("proxy_wait_s", 60.0).value
+        max_items = p("max_mission_items", MissionLimits.max_items).value
+        # ArduPilot's missions hold one item more than PX4's (its home): the cap fits both.
+        self.max_mission_views = max(0, (max_items - mission_item_count(0, "ardupilot"))
+                                     // ITEMS_PER_VIEWPOINT) if max_items > 0 else 0
         try:
             self.predictor_options = options_from_parameters(lambda name, default: p(name, default).value)
         except ValueError as error:
@@ -300,7 +317,8 @@ class ViewPlannerNode(Node):
             min_altitude=_or_default(goal.min_altitude, d.min_altitude),
             max_altitude=_or_default(goal.max_altitude, d.max_altitude),
             min_distance_to_proxy=_or_default(goal.min_distance_to_proxy, d.min_distance_to_proxy),
-            max_images=goal.max_images, max_flight_time_s=goal.max_flight_time_s,
+            max_images=self._image_budget(goal.planner or "oblique", goal.max_images),
+            max_flight_time_s=goal.max_flight_time_s,
             speed=_or_default(goal.speed, d.speed), geofence=self.geofence)
         planner = goal.planner or "oblique"
         try:
@@ -317,6 +335,25 @@ class ViewPlannerNode(Node):
                            parameters={**defaults, **parameters},
                            home=np.array([goal.home.x, goal.home.y, goal.home.z]),
                            tour=self.tour)
+
+    def _image_budget(self, planner: str, max_images: int) -> int:
+        """The goal's image budget, within what one mission may hold for a planner that
+        plans within a budget (the others are refused after planning when over it)."""
+        entry = PLANNERS.get(planner)
+        if not self.max_mission_views or entry is None or not entry.fits_budget or max_images < 0:
+            return max_images
+        return min(max_images or self.max_mission_views, self.max_mission_views)
+
+    def _check_mission_size(self, plan) -> None:
+        """NO_FEASIBLE_PLAN for a plan the bridge would refuse as too many mission items."""
+        if self.max_mission_views and len(plan.views) > self.max_mission_views:
+            raise PlanningError(
+                PlanningErrorCode.NO_FEASIBLE_PLAN,
+                f"{len(plan.views)} views need {mission_item_count(len(plan.views), 'ardupilot')} "
+                f"MAVLink mission items, over max_mission_items (the bridge's max_items) allowing "
+                f"{self.max_mission_views} views: ask an optimising planner for max_images "
+                f"<= {self.max_mission_views}, a sparser grid, or split it into sorties "
+                "(recon plan --battery-minutes)")
 
     def _execute(self, goal_handle):
         started = time.perf_counter()
@@ -337,6 +374,7 @@ class ViewPlannerNode(Node):
             validate_request(request)  # a bad goal is answered at once, not after the proxy wait
             context = self._wait_for_context(canceled)
             plan = plan_acquisition(context, request, Progress(report, canceled))
+            self._check_mission_size(plan)
             self._remember(plan.views, request)
         except Exception as error:  # answer the goal whatever went wrong inside
             return self._failed(goal_handle, result, error, started, "planning")
@@ -348,7 +386,10 @@ class ViewPlannerNode(Node):
         result.path = self.path_message(plan, header_stamp)
         result.error_code = Result.OK
         result.message = (f"{len(plan.views)} views ({plan.dropped_unsafe} unsafe dropped of "
-                          f"{plan.proposed}), {plan.path_length_m:.0f} m")
+                          f"{plan.proposed}), {plan.path_length_m:.0f} m"
+                          + ("" if plan.covered_fraction is None else
+                             f", {100 * plan.covered_fraction:.0f} % of the sample points seen "
+                             "from two views"))
         result.planning_time_s = time.perf_counter() - started
         result.path_length_m, result.flight_time_s = plan.path_length_m, plan.flight_time_s
         result.mean_reconstructability = plan.mean_reconstructability

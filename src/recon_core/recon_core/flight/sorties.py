@@ -20,6 +20,7 @@ from recon_core.planning.constraints import (
     CLIMB_MARGIN_M,
     FlightConstraints,
     SafetyChecker,
+    flown_path,
 )
 
 
@@ -34,10 +35,9 @@ class Sortie:
 
 
 def sortie_path(positions: np.ndarray, home: np.ndarray) -> np.ndarray:
-    """Home, straight up to the first altitude, the viewpoints, back above home, down."""
-    home = np.asarray(home, float)
-    first, last = positions[0], positions[-1]
-    return np.vstack([home, [home[0], home[1], first[2]], positions, [home[0], home[1], last[2]], home])
+    """Home, straight up to the first altitude, the viewpoints, back above home, down
+    (constraints.flown_path)."""
+    return flown_path(positions, home)
 
 
 def sortie_time(positions: np.ndarray, home: np.ndarray, speed_m_s: float, photo_time_s: float

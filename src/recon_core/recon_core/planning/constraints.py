@@ -201,6 +201,22 @@ def flight_path(positions: np.ndarray, home: np.ndarray, min_distance_m: float,
     return np.vstack([begin, positions, [home[0], home[1], last[2]]])
 
 
+def flown_path(positions: np.ndarray, home: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
+    """The whole path the vehicle flies, for its length and time: from home on the ground
+    straight up to the first viewpoint's altitude (a continuation in the air: from the
+    vehicle's position ``start`` to the first viewpoint), the viewpoints in order, back at the
+    last one's altitude to above home, and down to land. :func:`flight_path` is the part of it
+    that is checked for clearance."""
+    home = np.asarray(home, float).reshape(3)
+    positions = np.asarray(positions, float).reshape(-1, 3)
+    begin = [home] if start is None else [np.asarray(start, float).reshape(3)]
+    if len(positions) == 0:
+        return np.vstack([*begin, home])
+    if start is None:
+        begin.append([home[0], home[1], positions[0, 2]])
+    return np.vstack([*begin, positions, [home[0], home[1], positions[-1, 2]], home])
+
+
 class SafetyChecker:
     """Clearance, inside-the-proxy, altitude-band and geofence tests against one proxy."""
 

@@ -294,18 +294,23 @@ def plan_iterative(context: PlanningContext, request: PlanRequest, config: Itera
         new_slots = evaluator.add(poses)
         touched = np.zeros(len(evaluator.points), dtype=bool)
         touched[selected] = True
+        def step(_=None, iteration=iteration):
+            progress.report_values_throttled(iteration, evaluator)
+
         eliminate_redundant(evaluator, target, 0, progress.check_canceled, budget,
-                            slots=movable(evaluator.views_seeing(touched)))
+                            slots=movable(evaluator.views_seeing(touched)), on_removed=step)
         if constraints.max_images and len(evaluator) > constraints.max_images:
             eliminate_redundant(evaluator, target, constraints.max_images,
-                                progress.check_canceled, budget, slots=movable(evaluator.slots))
+                                progress.check_canceled, budget, slots=movable(evaluator.slots),
+                                on_removed=step)
         if config.adjust_evaluations:
             alive = set(evaluator.slots)
             drawn = np.zeros(len(evaluator.points), dtype=bool)
             drawn[neighbour_index[selected].ravel()] = True
             adjust_views(evaluator, [s for s in new_slots if s in alive],
                          dataclasses.replace(settings, scored=drawn if config.adjust_on_drawn else None),
-                         context.safety, constraints, progress.check_canceled, 1, budget)
+                         context.safety, constraints, progress.check_canceled, 1, budget,
+                         on_view=step)
         if np.minimum(evaluator.values, target).sum() < np.minimum(before[3], target).sum():
             evaluator.restore(before)  # keep only iterations that bring points nearer the target
         progress.report_values(iteration, evaluator)

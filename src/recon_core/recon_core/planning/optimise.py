@@ -110,11 +110,13 @@ def redundancy(evaluator: IncrementalEvaluator, slot: int, threshold: float, pro
 
 def eliminate_redundant(evaluator: IncrementalEvaluator, threshold: float, max_views: int,
                         check_canceled, budget: Budget | None = None,
-                        slots: list[int] | None = None, remove_redundant: bool = True) -> int:
+                        slots: list[int] | None = None, remove_redundant: bool = True,
+                        on_removed=None) -> int:
     """Remove the most redundant view while its redundancy is at least ``threshold`` (the
     min-max rule), and, while more than ``max_views`` (0 = no limit) remain, the least harmful
     ones regardless. ``slots`` limits the candidates (default: every view); with
-    ``remove_redundant`` False only the budget is enforced. Returns how many were removed.
+    ``remove_redundant`` False only the budget is enforced; ``on_removed()`` is called after
+    each removal (progress feedback). Returns how many were removed.
 
     A lazy max-heap keeps the redundancies: removing a view can only lower the values of the
     points it saw, so a stale entry is an upper bound and is recomputed only when it reaches
@@ -161,6 +163,8 @@ def eliminate_redundant(evaluator: IncrementalEvaluator, threshold: float, max_v
         evaluator.remove([slot])
         alive.discard(slot)
         removed += 1
+        if on_removed is not None:
+            on_removed()
     return removed
 
 
@@ -245,9 +249,12 @@ def adjust_view(evaluator: IncrementalEvaluator, slot: int, settings: AdjustSett
 
 def adjust_views(evaluator: IncrementalEvaluator, slots: list[int], settings: AdjustSettings,
                  safety: SafetyChecker, constraints: FlightConstraints, check_canceled,
-                 max_sweeps: int, budget: Budget | None = None, on_sweep=None) -> list[int]:
+                 max_sweeps: int, budget: Budget | None = None, on_sweep=None,
+                 on_view=None) -> list[int]:
     """Sweeps of :func:`adjust_view` over ``slots`` until no view improves, ``max_sweeps`` or
-    the budget ends; returns the slots the views hold afterwards."""
+    the budget ends; returns the slots the views hold afterwards. ``on_sweep(sweep)`` is
+    called after each sweep, ``on_view(sweep)`` after each view searched (progress feedback;
+    sweeps count from 1)."""
     budget = budget or Budget()
     slots = list(slots)
     for sweep in range(max_sweeps):
@@ -259,6 +266,8 @@ def adjust_views(evaluator: IncrementalEvaluator, slots: list[int], settings: Ad
             if moved is not None:
                 slots[index] = moved
                 improved += 1
+            if on_view is not None:
+                on_view(sweep + 1)
         if on_sweep is not None:
             on_sweep(sweep + 1)
         if improved == 0:

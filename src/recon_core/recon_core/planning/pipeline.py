@@ -25,6 +25,7 @@ from recon_core.planning.constraints import (
     SafetyChecker,
     SafetyReport,
     flight_path,
+    flown_path,
     safe_takeoff_point,
 )
 from recon_core.planning.evaluation import IncrementalEvaluator, Pose
@@ -168,6 +169,10 @@ def _make_into(future: Future, name: str, options: PredictorOptions) -> None:
         future.set_exception(error)
 
 
+FEEDBACK_PERIOD_S = 1.0
+"""Least time between two feedback reports from inside one planner step."""
+
+
 class Progress:
     """Feedback and cancellation for long planners; callers subclass or pass callables.
     ``report(iteration, num_views, mean, p10)`` gets the predicted reconstructability's mean
@@ -179,6 +184,7 @@ class Progress:
         self._canceled = canceled
         self.last_iteration = 0
         self._evaluator: IncrementalEvaluator | None = None
+        self._reported_at = -np.inf
 
     @property
     def points_scored(self) -> int:
@@ -195,6 +201,14 @@ class Progress:
         values = evaluator.values
         self.report(iteration, len(evaluator), float(values.mean()),
                     float(np.percentile(values, 10)))
+        self._reported_at = time.monotonic()
+
+    def report_values_throttled(self, iteration: int, evaluator: IncrementalEvaluator) -> None:
+        """report_values, at most every FEEDBACK_PERIOD_S: called inside a long step (an
+        elimination of hundreds of views, a sweep of adjustments), so a client sees the view
+        count and the values move instead of one report at the end."""
+        if time.monotonic() - self._reported_at >= FEEDBACK_PERIOD_S:
+            self.report_values(iteration, evaluator)
 
     def is_canceled(self) -> bool:
         return self._canceled is not None and bool(self._canceled())
@@ -255,7 +269,10 @@ class PlanResult:
     views: ViewSet
     """The viewpoints in flying order."""
     path: np.ndarray
-    """(V + 2, 3) home, the viewpoints in order, home."""
+    """The path flown (constraints.flown_path): home, straight up to the first viewpoint's
+    altitude, the viewpoints in order, back at the last one's altitude above home, home; a
+    re-plan's starts at the vehicle's position instead of the climb. ``path[0]`` is where it
+    takes off (or continues), ``path[-1]`` home."""
     path_length_m: float
     flight_time_s: float
     proposed: int
@@ -272,6 +289,10 @@ class PlanResult:
     """Points the planner's predictor scored while planning, its start's views included (a
     ``work_limit_points`` bounds what follows the start); the trimming to the flight time and
     the final scores are not counted. 0 for planners that score nothing, as the grid."""
+    covered_fraction: float | None = None
+    """Share of the sample points that two or more of the plan's views see, the least a point
+    needs to be reconstructed (with a re-plan's photos taken); None without samples. A budget
+    too small for the scene shows here: a plan is refused only when it is 0."""
 
     @property
     def mean_reconstructability(self) -> float:
@@ -299,6 +320,17 @@ def _check_safety(safety: SafetyChecker, positions: np.ndarray, constraints: Fli
         progress.check_canceled()
         reports.append(safety.check(positions[start:start + SAFETY_CHUNK], constraints))
     return SafetyReport.concatenate(reports)
+
+
+def check_planner_defaults(defaults: dict) -> None:
+    """ValueError unless ``defaults`` maps registered planner names to parameters each of them
+    takes (a node's planner_parameters, refused at start, not by the goals that use them)."""
+    for name, values in defaults.items():
+        if name not in PLANNERS:
+            raise ValueError(f"planner_parameters names planner {name!r}; registered: {sorted(PLANNERS)}")
+        if not isinstance(values, dict):
+            raise ValueError(f"planner_parameters for {name!r} is not a mapping of names to values")
+        build_config(PLANNERS[name].config_type, values, planner=name)
 
 
 def validate_request(request: PlanRequest):
@@ -484,9 +516,9 @@ def _clear_takeoff(views: ViewSet, home: np.ndarray, request: PlanRequest,
 
 
 def _flight_time(views: ViewSet, request: PlanRequest) -> tuple[np.ndarray, float, float]:
-    home = np.asarray(request.home, dtype=float).reshape(3)
-    start = home if request.start is None else np.asarray(request.start, dtype=float).reshape(3)
-    path = np.vstack([start, views.positions, home])
+    """The path flown (constraints.flown_path: the take-off climb and the landing included,
+    as the bridge flies them), its length and the estimated flight time."""
+    path = flown_path(views.positions, request.home, request.start)
     length = tour_length(path)
     return path, length, length / request.constraints.speed + request.photo_time_s * len(views)
 
@@ -594,7 +626,8 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
                             + (f" (max_images {constraints.max_images})" if constraints.max_images else ""))
     result = PlanResult(ordered, path, length, flight_time, len(proposal),
                         int(len(proposal) - report.ok.sum()) + unreachable,
-                        time.perf_counter() - started, climbs, values, progress.points_scored)
+                        time.perf_counter() - started, climbs, values, progress.points_scored,
+                        None if triangulated is None else triangulated / len(context.samples))
     progress.report(progress.last_iteration + 1, len(ordered), result.mean_reconstructability,
                     result.p10_reconstructability)
     return result

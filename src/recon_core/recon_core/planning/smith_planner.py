@@ -125,5 +125,6 @@ def plan_smith2018(context: PlanningContext, request: PlanRequest, config: Smith
     budget = Budget.starting_now(config.time_limit_s, evaluator, config.work_limit_points)
     adjust_views(evaluator, slots, settings, context.safety, constraints,
                  progress.check_canceled, config.max_sweeps, budget,
-                 on_sweep=lambda sweep: progress.report_values(1 + sweep, evaluator))
+                 on_sweep=lambda sweep: progress.report_values(1 + sweep, evaluator),
+                 on_view=lambda sweep: progress.report_values_throttled(sweep, evaluator))
     return evaluator.view_set()

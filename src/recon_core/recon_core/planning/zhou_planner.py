@@ -106,7 +106,9 @@ def plan_zhou2020(context: PlanningContext, request: PlanRequest, config: Zhou20
     evaluator.add(poses)
     progress.report_values(1, evaluator)
     budget = Budget.starting_now(config.time_limit_s, evaluator, config.work_limit_points)
+    # Iteration 1 is the dense start, 2 the elimination (reported as it goes).
     eliminate_redundant(evaluator, target_for(request.predictor, config.target),
-                        constraints.max_images, progress.check_canceled, budget)
+                        constraints.max_images, progress.check_canceled, budget,
+                        on_removed=lambda: progress.report_values_throttled(2, evaluator))
     progress.report_values(2, evaluator)
     return evaluator.view_set()

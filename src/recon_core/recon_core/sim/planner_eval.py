@@ -2,14 +2,17 @@
 
 Each planner x predictor plans on the proxy (as it would onsite), then the plan is checked
 against the *true* scene: a proxy is inexact, and a real drone would hit what it missed, so the
-views and legs the true scene makes unsafe are counted, reported and not flown. The rest is
+views and legs the true scene makes unsafe are counted and reported, and the unsafe views are
+not flown (the views at an unsafe leg's ends are: the lab does not re-route). The rest is
 rendered at the true poses, reconstructed from the recorded (noisy) poses with the real chain,
 aligned to the truth and evaluated against it (README, ground truth), as the dataset's flights
 are. The numbers are the paper's Tables 3-8: images, flight time, accuracy and completeness at
 70/80/90/95 %, precision, recall and F-score at the dataset threshold.
 
 Every run lives in ``out/runs/<planner>__<predictor>/`` and is skipped when its result.json
-exists, so an interrupted evaluation resumes; eval.json and report.md are written last.
+exists, so an interrupted evaluation resumes; eval.json and report.md are written last. A run
+whose planner finds no plan (its error code, as a planning goal would get) is reported as such
+and the others go on; it is tried again by a rerun.
 ``out/settings.json`` records what the runs depend on (the whole configuration but the lists
 of planners and predictors, and the shipped learned weights' hashes): a rerun with other
 settings or other weights is refused, instead of mixing old runs into a new table.
@@ -21,19 +24,19 @@ import dataclasses
 import hashlib
 import json
 import logging
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
+from recon_core.errors import PlanningError, PlanningErrorCode
 from recon_core.geometry.camera import ViewSet
 from recon_core.geometry.sampling import sample_surface
 from recon_core.geometry.views_io import load_views, save_views
 from recon_core.metrics import quality_from_distances
 from recon_core.planning import PLANNERS, PlanningContext, PlanRequest, plan_acquisition
-from recon_core.planning.constraints import FlightConstraints, SafetyChecker, flight_path
+from recon_core.planning.constraints import FlightConstraints, SafetyChecker, flight_path, flown_path
 from recon_core.planning.oblique import ObliqueGridConfig
 from recon_core.planning.parameters import build_config
 from recon_core.planning.tour import tour_length
@@ -99,12 +102,19 @@ class PlannerEvalConfig:
     time limit; validated by the planner like any request's."""
 
     def __post_init__(self):
+        """Bad names and parameters get the codes a planning goal would (PlanningError); the
+        evaluation's own settings a ValueError."""
         unknown = [p for p in self.planners if p not in PLANNERS]
         if unknown:
-            raise ValueError(f"unknown planner(s) {unknown}; known: {sorted(PLANNERS)}")
+            raise PlanningError(PlanningErrorCode.UNKNOWN_PLANNER,
+                                f"unknown planner(s) {unknown}; known: {sorted(PLANNERS)}")
         unknown = [p for p in self.predictors if p not in PREDICTORS]
         if unknown:
-            raise ValueError(f"unknown predictor(s) {unknown}; known: {sorted(PREDICTORS)}")
+            raise PlanningError(PlanningErrorCode.UNKNOWN_PREDICTOR,
+                                f"unknown predictor(s) {unknown}; known: {sorted(PREDICTORS)}")
+        if self.max_images < 0:
+            raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
+                                f"max_images must be >= 0 (0 = no limit), not {self.max_images}")
         if self.proxy not in ("fine", "inter", "coarse", "box"):
             raise ValueError(f"unknown proxy level {self.proxy!r}; known: fine, inter, coarse, box")
         if not self.planning_time_s >= 0.0:
@@ -117,9 +127,13 @@ class PlannerEvalConfig:
             raise ValueError("give at least one planner and one predictor")
         unknown = [p for p in self.planner_parameters if p not in self.planners]
         if unknown:
-            raise ValueError(f"parameters for planner(s) {unknown} that this evaluation does not run")
+            raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
+                                f"parameters for planner(s) {unknown} that this evaluation does not run")
         for planner, parameters in self.planner_parameters.items():
-            build_config(PLANNERS[planner].config_type, parameters, planner=planner)  # before any work
+            try:
+                build_config(PLANNERS[planner].config_type, parameters, planner=planner)  # before any work
+            except ValueError as error:
+                raise PlanningError(PlanningErrorCode.INVALID_REQUEST, str(error)) from None
 
     @property
     def threshold(self) -> float:
@@ -155,14 +169,15 @@ def _unsafe(checker: SafetyChecker, views: ViewSet, home: np.ndarray,
     return ~view_ok, int((~legs_ok).sum())
 
 
-def flown_tour(path: np.ndarray, unsafe_views: np.ndarray, speed_m_s: float,
-                photo_time_s: float) -> tuple[float, float]:
-    """Length (m) and time (s) of the tour as flown: the planned ``path`` (home, the views in
-    order, home) less the views the true scene makes unsafe, at the cruise speed with a photo
-    stop at each view left (the planner's own estimate, on what is flown)."""
-    keep = np.concatenate([[True], ~np.asarray(unsafe_views, bool), [True]])
-    length = tour_length(np.asarray(path)[keep])
-    return length, length / speed_m_s + photo_time_s * int(keep.sum() - 2)
+def flown_tour(positions: np.ndarray, home: np.ndarray, unsafe_views: np.ndarray, speed_m_s: float,
+               photo_time_s: float) -> tuple[float, float]:
+    """Length (m) and time (s) of the tour as flown: the planned views (``positions``, in
+    flying order) less those the true scene makes unsafe, from ``home`` and back as the
+    vehicle flies them (constraints.flown_path), at the cruise speed with a photo stop at each
+    view left (the planner's own estimate, on what is flown)."""
+    kept = np.asarray(positions, float)[~np.asarray(unsafe_views, bool)]
+    length = tour_length(flown_path(kept, home))
+    return length, length / speed_m_s + photo_time_s * len(kept)
 
 
 def _with_flown_tour(stats: dict, directory: Path, config: PlannerEvalConfig, planner: str,
@@ -175,9 +190,8 @@ def _with_flown_tour(stats: dict, directory: Path, config: PlannerEvalConfig, pl
         return stats
     flown = load_views(directory / "views.json")
     request = plan_request(config, planner, predictor)
-    path = np.vstack([stats["home"], flown.positions, stats["home"]])
-    length, flight_time = flown_tour(path, np.zeros(len(flown), bool), request.constraints.speed,
-                                     request.photo_time_s)
+    length, flight_time = flown_tour(flown.positions, stats["home"], np.zeros(len(flown), bool),
+                                     request.constraints.speed, request.photo_time_s)
     return {**stats, "planned_flight_time_s": stats["flight_time_s"],
             "planned_path_length_m": stats["path_length_m"], "flight_time_s": flight_time,
             "path_length_m": length}
@@ -217,20 +231,28 @@ def _plan(config: PlannerEvalConfig, proxy: trimesh.Trimesh, planner: str, predi
     return plan_acquisition(PlanningContext(proxy, samples), request), request
 
 
+def failed_run(planner: str, predictor: str, code: str, message: str) -> dict:
+    """A run that produced nothing to fly: its planner's error code and message, in place of
+    the numbers (eval.json, report.md). Not recorded as done: a rerun tries it again."""
+    return {"planner": planner, "predictor": predictor, "error": {"code": code, "message": message}}
+
+
 def run_one(out: Path, config: PlannerEvalConfig, scene, proxy: trimesh.Trimesh,
             truth_samples: np.ndarray, planner: str, predictor: str) -> dict:
-    """Plan, check against the truth, fly, reconstruct, align and score one planner x predictor."""
+    """Plan, check against the truth, fly, reconstruct, align and score one planner x predictor
+    (failed_run when the planner finds no plan, or every view of its plan is unsafe)."""
     name = f"{planner}__{predictor}"
     directory = out / "runs" / name
     result_path = directory / "result.json"
     if result_path.exists():
         return _with_flown_tour(json.loads(result_path.read_text()), directory, config, planner,
                                 predictor)
-    directory.mkdir(parents=True, exist_ok=True)
     if not (directory / "views.json").exists():
-        started = time.perf_counter()
-        plan, request = _plan(config, proxy, planner, predictor)
-        planning_time = time.perf_counter() - started
+        try:
+            plan, request = _plan(config, proxy, planner, predictor)
+        except PlanningError as error:
+            log.warning("%s: %s: %s", name, error.code.name, error.message)
+            return failed_run(planner, predictor, error.code.name, error.message)
         true_constraints = dataclasses.replace(request.constraints,
                                                min_distance_to_proxy=config.true_clearance_m,
                                                min_altitude=-np.inf, max_altitude=np.inf)
@@ -238,14 +260,18 @@ def run_one(out: Path, config: PlannerEvalConfig, scene, proxy: trimesh.Trimesh,
                                             true_constraints)
         flown = plan.views.subset(np.nonzero(~unsafe_views)[0])
         if len(flown) == 0:
-            raise ValueError(f"{name}: every one of the {len(plan.views)} planned views is unsafe "
-                             "against the true scene")
-        length, flight_time = flown_tour(plan.path, unsafe_views, request.constraints.speed,
-                                         request.photo_time_s)
+            message = (f"every one of the {len(plan.views)} planned views is unsafe against the true "
+                       "scene: nothing to fly")
+            log.warning("%s: %s", name, message)
+            return failed_run(planner, predictor, "NO_FEASIBLE_PLAN", message)
+        directory.mkdir(parents=True, exist_ok=True)
+        length, flight_time = flown_tour(plan.views.positions, plan.path[0], unsafe_views,
+                                         request.constraints.speed, request.photo_time_s)
         plan_stats = {"planned_images": len(plan.views), "unsafe_views": int(unsafe_views.sum()),
                       "unsafe_legs": unsafe_legs, "flight_time_s": flight_time,
                       "path_length_m": length, "planned_flight_time_s": plan.flight_time_s,
-                      "planned_path_length_m": plan.path_length_m, "planning_time_s": planning_time,
+                      "planned_path_length_m": plan.path_length_m,
+                      "planning_time_s": plan.planning_time_s,
                       "points_scored": plan.points_scored, "home": plan.path[0].tolist(),
                       "predicted_mean": plan.mean_reconstructability}
         (directory / "plan.json").write_text(json.dumps(plan_stats, indent=1))
@@ -356,7 +382,9 @@ def evaluate_planners(config: PlannerEvalConfig, out: Path) -> dict:
             runs.append(run_one(out, config, scene, proxy, truth_samples, planner, predictor))
     report = {"scene": config.scene.name, "proxy": config.proxy, "threshold_m": config.threshold,
               "runs": runs}
-    _error_maps(out, scene, truth_samples, runs, config.threshold)
+    scored = [run for run in runs if "error" not in run]
+    if scored:
+        _error_maps(out, scene, truth_samples, scored, config.threshold)
     # Each written whole, eval.json last: a report beside it is never older than it.
     partial = out / "report.partial.md"
     partial.write_text(report_markdown(report), encoding="utf-8")
@@ -388,6 +416,10 @@ def report_markdown(report: dict) -> str:
              "| georef. offset cm |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for run in report["runs"]:
+        if "error" in run:
+            lines.append(f"| {run['planner']} | {run['predictor']} | no plan: "
+                         f"{run['error']['code']}, {run['error']['message']} |" + " |" * 9)
+            continue
         accuracy = "/".join(cm(run["accuracy_m"][q]) for q in PERCENTILES)
         completeness = "/".join(cm(run["completeness_m"][q]) for q in PERCENTILES)
         lines.append(f"| {run['planner']} | {run['predictor']} | {run['images']} "
@@ -399,32 +431,48 @@ def report_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+ERROR_MAP_POINTS = 200_000
+"""Most reconstructed points drawn per accuracy map (evenly strided): a flight's cloud holds
+millions."""
+
+
 def _error_maps(out: Path, scene, truth_samples: np.ndarray, runs: list[dict], threshold: float) -> None:
-    """Top view per run: true-surface samples coloured by the distance to the reconstruction
-    (green within the threshold, red at twice it or missing)."""
+    """Top views per run (green within the threshold, red at twice it or beyond):
+    completeness_maps.png, the true-surface samples coloured by the distance to the
+    reconstruction (a hole is red); accuracy_maps.png, the reconstructed points coloured by
+    their distance to the true surface (a stray point is red)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    def points_of(run: dict, kind: str) -> tuple[np.ndarray, np.ndarray]:
+        with np.load(out / "runs" / f"{run['planner']}__{run['predictor']}" / "truth.npz") as data:
+            if kind == "completeness":
+                return truth_samples, data["completeness"]
+            step = max(1, -(-len(data["points"]) // ERROR_MAP_POINTS))
+            return data["points"][::step], data["accuracy"][::step]
+
     columns = min(len(runs), 4)
     rows = -(-len(runs) // columns)
-    figure, axes = plt.subplots(rows, columns, figsize=(4 * columns, 4 * rows), squeeze=False)
-    order = np.argsort(truth_samples[:, 2])  # roofs drawn over the ground beneath them
-    for axis, run in zip(axes.ravel(), runs):
-        with np.load(out / "runs" / f"{run['planner']}__{run['predictor']}" / "truth.npz") as data:
-            completeness = np.minimum(data["completeness"], 2 * threshold)
-        image = axis.scatter(truth_samples[order, 0], truth_samples[order, 1], c=completeness[order],
-                             s=0.3, cmap="RdYlGn_r", vmin=0, vmax=2 * threshold, rasterized=True)
-        axis.set_title(f"{run['planner']} / {run['predictor']}: {run['images']} images, "
-                       f"F {run['f_score']:.2f}", fontsize=9)
-        axis.set_aspect("equal")
-        axis.set_xticks([])
-        axis.set_yticks([])
-    for axis in axes.ravel()[len(runs):]:
-        axis.axis("off")
-    figure.colorbar(image, ax=axes.ravel().tolist(), shrink=0.8,
-                    label="distance to the reconstruction (m)")
-    figure.suptitle(f"completeness error, {scene.name}")
-    figure.savefig(out / "completeness_maps.png", dpi=110)
-    plt.close(figure)
+    for kind, label in (("completeness", "distance of the true surface to the reconstruction (m)"),
+                        ("accuracy", "distance of the reconstruction to the true surface (m)")):
+        figure, axes = plt.subplots(rows, columns, figsize=(4 * columns, 4 * rows), squeeze=False)
+        image = None
+        for axis, run in zip(axes.ravel(), runs):
+            points, distances = points_of(run, kind)
+            order = np.argsort(points[:, 2])  # roofs drawn over the ground beneath them
+            image = axis.scatter(points[order, 0], points[order, 1],
+                                 c=np.minimum(distances[order], 2 * threshold), s=0.3, cmap="RdYlGn_r",
+                                 vmin=0, vmax=2 * threshold, rasterized=True)
+            axis.set_title(f"{run['planner']} / {run['predictor']}: {run['images']} images, "
+                           f"F {run['f_score']:.2f}", fontsize=9)
+            axis.set_aspect("equal")
+            axis.set_xticks([])
+            axis.set_yticks([])
+        for axis in axes.ravel()[len(runs):]:
+            axis.axis("off")
+        figure.colorbar(image, ax=axes.ravel().tolist(), shrink=0.8, label=label)
+        figure.suptitle(f"{kind} error, {scene.name}")
+        figure.savefig(out / f"{kind}_maps.png", dpi=110)
+        plt.close(figure)
