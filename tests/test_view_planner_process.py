@@ -146,7 +146,9 @@ def test_planner_parameters_from_the_parameters_file_reach_the_planner(isolated_
     params = tmp_path / "view_planner.yaml"
     params.write_text("/view_planner:\n  ros__parameters:\n    planner_parameters: |\n"
                       "      oblique: {flight_altitude: 35.0}\n")
-    answer = _plan_once(isolated_ros, tmp_path, {}, params, planner="oblique", predictor="smith")
+    # No mission ceiling: the 35 m grid has more views than one mission of the bridge's.
+    answer = _plan_once(isolated_ros, tmp_path, {"max_mission_items": 0}, params, planner="oblique",
+                        predictor="smith")
     assert answer.error_code == PlanAcquisition.Result.OK, answer.message
     heights = [pose.pose.position.z for pose in answer.path.poses]
     assert 34.0 < max(heights) < 36.0, max(heights)

@@ -376,6 +376,11 @@ def cmd_eval_predictor(args: argparse.Namespace) -> int:
     return 0
 
 
+NO_PLAN_STATUS = 3
+"""`recon eval planner`'s exit status when its table was written but a run found no plan (1
+is Python's for an uncaught error, 2 a bad request)."""
+
+
 def cmd_eval_planner(args: argparse.Namespace) -> int:
     from recon_core.sim.planner_eval import PlannerEvalConfig, evaluate_planners, scene_spec
 
@@ -396,7 +401,7 @@ def cmd_eval_planner(args: argparse.Namespace) -> int:
               f"P {run['precision']:.3f}  R {run['recall']:.3f}  F {run['f_score']:.3f}")
     print(f"-> {args.out / 'eval.json'}, {args.out / 'report.md'}, "
           f"{args.out / 'completeness_maps.png'}, {args.out / 'accuracy_maps.png'}")
-    return 1 if any("error" in run for run in report["runs"]) else 0
+    return NO_PLAN_STATUS if any("error" in run for run in report["runs"]) else 0
 
 
 def planner_assignments(assignments: list[str]) -> dict[str, dict]:
@@ -618,7 +623,7 @@ def build_parser() -> argparse.ArgumentParser:
                               help="a planner parameter, e.g. smith2018.max_sweeps=0 (repeatable)")
     eval_planner.add_argument("--out", type=Path, required=True,
                               help="folder: eval.json, report.md, completeness_maps.png, "
-                                   "accuracy_maps.png, runs/ (exit status 1 when a run found no plan)")
+                                   "accuracy_maps.png, runs/ (exit status 3 when a run found no plan)")
     eval_planner.set_defaults(run=cmd_eval_planner)
 
     bag = commands.add_parser("bag", help="rosbag2 bags (MCAP / SQLite) recorded by ROS 2 or the graph")

@@ -95,8 +95,9 @@ def test_weights_round_trip_and_bad_files(tmp_path):
 def test_devices_are_checked_where_they_are_named():
     assert learned.resolve_device("cpu") == "cpu"
     assert learned.resolve_device("auto") == ("cuda" if torch.cuda.is_available() else "cpu")
-    with pytest.raises(ValueError, match="auto, cpu, cuda or cuda:N"):
-        learned.resolve_device("gpu")
+    for bad in ("gpu", "cuda:", "cuda:x"):
+        with pytest.raises(ValueError, match="auto, cpu, cuda or cuda:N"):
+            learned.resolve_device(bad)
     # A GPU this machine lacks: said so, not reported later as an unreadable weights file.
     with pytest.raises(ValueError, match="CUDA device"):
         learned.resolve_device(f"cuda:{torch.cuda.device_count()}")

@@ -123,6 +123,27 @@ def test_planner_improves_on_its_start_within_budget_and_safely(small, planner):
     assert 0.0 < covered < 1.0 and result.covered_fraction == pytest.approx(covered)
 
 
+def test_the_mission_ceiling_cuts_a_plan_down_and_is_not_a_budget_to_fill(small):
+    """max_mission_views (the bridge's item limit) is a ceiling: far above the plan it changes
+    nothing (max_images would be filled), below it the plan is cut to it, and a grid over it
+    is refused."""
+    constraints = FlightConstraints(min_altitude=5.0, max_altitude=80.0)
+
+    def views(planner, cap):
+        request = PlanRequest(camera=CAMERA, planner=planner, predictor="smith", constraints=constraints,
+                              parameters=FAST.get(planner, {}), home=np.array([50.0, -50.0, 1.0]),
+                              tour=TourConfig(time_limit_s=0.2), max_mission_views=cap)
+        return len(plan_acquisition(small, request).views)
+
+    free = views("smith2018", 0)
+    assert views("smith2018", 1000) == free > 12
+    assert views("smith2018", 12) == 12
+    with pytest.raises(PlanningError) as caught:
+        views("oblique", 12)
+    assert caught.value.code == PlanningErrorCode.NO_FEASIBLE_PLAN
+    assert "over the 12 one mission may hold" in caught.value.message
+
+
 @pytest.mark.parametrize("planner", ["smith2018", "zhou2020", "iterative"])
 def test_feedback_comes_from_inside_the_long_steps(small, planner, monkeypatch):
     """With no least period between reports, zhou2020's elimination reports as its view count

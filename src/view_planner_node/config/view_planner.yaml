@@ -33,8 +33,8 @@
     # A goal that arrives before the first proxy, or while one is being prepared, waits this
     # long for it (s), then answers NO_PROXY.
     proxy_wait_s: 60.0
-    # The mission bridge's max_items: the optimising planners plan within the viewpoints one
-    # mission may hold (3 MAVLink items each), and a larger plan (a dense grid) is refused
+    # The mission bridge's max_items: an optimising planner's plan over the viewpoints one
+    # mission may hold (3 MAVLink items each) is cut down to them, and a larger grid is refused
     # with NO_FEASIBLE_PLAN, since the bridge would refuse it; 0 = no limit.
     max_mission_items: 2000
     # The learned predictors run in-process, with the same options as recon_predictor's (give

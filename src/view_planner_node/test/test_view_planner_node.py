@@ -6,6 +6,7 @@ import random
 import threading
 import time
 
+import numpy as np
 import pytest
 import rclpy
 import trimesh
@@ -127,6 +128,13 @@ def test_every_planner_runs_through_the_action(graph, planner, parameters):
     assert feedback[-1].p10_reconstructability == pytest.approx(result.p10_reconstructability)
     assert feedback[-1].num_views == len(result.path.poses) - 4
     assert result.mean_reconstructability > 0 and result.flight_time_s > 0
+    # The views' poses on the path are the viewpoints, with their camera orientation.
+    on_path = np.array([[q.pose.position.x, q.pose.position.y, q.pose.position.z, q.pose.orientation.x,
+                         q.pose.orientation.y, q.pose.orientation.z, q.pose.orientation.w]
+                        for q in result.path.poses[2:-2]])
+    viewpoints = np.hstack([np.reshape(result.viewpoints.positions, (-1, 3)),
+                            np.reshape(result.viewpoints.orientations, (-1, 4))])
+    np.testing.assert_allclose(on_path, viewpoints, atol=1e-5)
 
 
 @pytest.mark.parametrize("fields, code, words", [
@@ -156,7 +164,9 @@ def test_unusable_proxies_are_refused_and_the_node_stays_up():
     NO_PROXY with the reason (planning on the old proxy would fly a stale scene), and the node
     stays up; a usable proxy afterwards plans again. A goal sent before a message arrives
     meets the state before it, so each waits for the planner to take the proxy in."""
-    with running_planner("sample_spacing:=1.0", "proxy_wait_s:=30.0") as (planner, client, action):
+    # No mission ceiling: the 30 m grid below has more views than one mission of the bridge's.
+    with running_planner("sample_spacing:=1.0", "proxy_wait_s:=30.0",
+                         "max_mission_items:=0") as (planner, client, action):
         started = time.monotonic()
         result, _, _ = send(action, PlanAcquisition.Goal(planner="nope"))
         assert result.error_code == PlanAcquisition.Result.UNKNOWN_PLANNER
@@ -199,4 +209,4 @@ def test_plans_stay_within_the_missions_the_bridge_accepts():
         assert 0 < len(result.viewpoints.positions) // 3 <= 15  # 30 views without the cap
         result, _, _ = send(action, goal("oblique", parameters_yaml="{flight_altitude: 30.0}"))
         assert result.error_code == PlanAcquisition.Result.NO_FEASIBLE_PLAN, result.message
-        assert "max_mission_items" in result.message and "15 views" in result.message
+        assert "over the 15 one mission may hold (the bridge's max_items)" in result.message

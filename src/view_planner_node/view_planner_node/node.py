@@ -86,8 +86,8 @@ def _or_default(value, default):
 
 
 PARAMETER_DESCRIPTIONS = {
-    "max_mission_items": "the bridge's max_items: optimising planners plan within the views it "
-                         "allows, and a plan needing more is refused (0 = no limit)",
+    "max_mission_items": "the bridge's max_items: a plan over the viewpoints it allows is cut "
+                         "down to them (optimising planners) or refused (0 = no limit)",
     "default_predictor": "predictor for requests that leave theirs empty",
     "flight_altitude": "default oblique grid altitude (m)",
     "front_overlap": "default forward overlap (0..1)",
@@ -151,8 +151,12 @@ class ViewPlannerNode(Node):
         self.proxy_wait_s = p("proxy_wait_s", 60.0).value
         max_items = p("max_mission_items", MissionLimits.max_items).value
         # ArduPilot's missions hold one item more than PX4's (its home): the cap fits both.
-        self.max_mission_views = max(0, (max_items - mission_item_count(0, "ardupilot"))
-                                     // ITEMS_PER_VIEWPOINT) if max_items > 0 else 0
+        self.max_mission_views = (max_items - mission_item_count(0, "ardupilot")) // ITEMS_PER_VIEWPOINT
+        if max_items == 0:
+            self.max_mission_views = 0  # no limit
+        elif self.max_mission_views < 1:
+            raise SystemExit(f"view_planner: max_mission_items {max_items} holds no viewpoint (a "
+                             f"mission of one takes {mission_item_count(1, 'ardupilot')}); 0 = no limit")
         try:
             self.predictor_options = options_from_parameters(lambda name, default: p(name, default).value)
         except ValueError as error:
@@ -317,8 +321,7 @@ class ViewPlannerNode(Node):
             min_altitude=_or_default(goal.min_altitude, d.min_altitude),
             max_altitude=_or_default(goal.max_altitude, d.max_altitude),
             min_distance_to_proxy=_or_default(goal.min_distance_to_proxy, d.min_distance_to_proxy),
-            max_images=self._image_budget(goal.planner or "oblique", goal.max_images),
-            max_flight_time_s=goal.max_flight_time_s,
+            max_images=goal.max_images, max_flight_time_s=goal.max_flight_time_s,
             speed=_or_default(goal.speed, d.speed), geofence=self.geofence)
         planner = goal.planner or "oblique"
         try:
@@ -334,26 +337,7 @@ class ViewPlannerNode(Node):
                            constraints=constraints, grid=self.grid_defaults,
                            parameters={**defaults, **parameters},
                            home=np.array([goal.home.x, goal.home.y, goal.home.z]),
-                           tour=self.tour)
-
-    def _image_budget(self, planner: str, max_images: int) -> int:
-        """The goal's image budget, within what one mission may hold for a planner that
-        plans within a budget (the others are refused after planning when over it)."""
-        entry = PLANNERS.get(planner)
-        if not self.max_mission_views or entry is None or not entry.fits_budget or max_images < 0:
-            return max_images
-        return min(max_images or self.max_mission_views, self.max_mission_views)
-
-    def _check_mission_size(self, plan) -> None:
-        """NO_FEASIBLE_PLAN for a plan the bridge would refuse as too many mission items."""
-        if self.max_mission_views and len(plan.views) > self.max_mission_views:
-            raise PlanningError(
-                PlanningErrorCode.NO_FEASIBLE_PLAN,
-                f"{len(plan.views)} views need {mission_item_count(len(plan.views), 'ardupilot')} "
-                f"MAVLink mission items, over max_mission_items (the bridge's max_items) allowing "
-                f"{self.max_mission_views} views: ask an optimising planner for max_images "
-                f"<= {self.max_mission_views}, a sparser grid, or split it into sorties "
-                "(recon plan --battery-minutes)")
+                           tour=self.tour, max_mission_views=self.max_mission_views)
 
     def _execute(self, goal_handle):
         started = time.perf_counter()
@@ -374,7 +358,6 @@ class ViewPlannerNode(Node):
             validate_request(request)  # a bad goal is answered at once, not after the proxy wait
             context = self._wait_for_context(canceled)
             plan = plan_acquisition(context, request, Progress(report, canceled))
-            self._check_mission_size(plan)
             self._remember(plan.views, request)
         except Exception as error:  # answer the goal whatever went wrong inside
             return self._failed(goal_handle, result, error, started, "planning")
@@ -524,12 +507,16 @@ class ViewPlannerNode(Node):
         path = Path()
         path.header.frame_id, path.header.stamp = "map", stamp
         quats = plan.views.quaternions
+        # plan.path (constraints.flown_path): the take-off and the climb (a re-plan: the
+        # vehicle's position), the views, above home and home; the views' poses carry their
+        # camera orientation, the others none.
+        first = len(plan.path) - len(quats) - 2
         for i, position in enumerate(plan.path):
             pose = PoseStamped()
             pose.header = path.header
             pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = (
                 float(v) for v in position)
-            q = quats[i - 1] if 0 < i <= len(quats) else (0.0, 0.0, 0.0, 1.0)
+            q = quats[i - first] if first <= i < first + len(quats) else (0.0, 0.0, 0.0, 1.0)
             (pose.pose.orientation.x, pose.pose.orientation.y, pose.pose.orientation.z,
              pose.pose.orientation.w) = (float(v) for v in q)
             path.poses.append(pose)

@@ -73,6 +73,11 @@ class PlanRequest:
     start: np.ndarray | None = None
     """Re-planning in flight: where the vehicle is. The tour starts there (the leg to the
     first view is checked like every other) and still ends at ``home``."""
+    max_mission_views: int = 0
+    """Most viewpoints one mission may hold (the bridge's item limit; 0 = none). A ceiling,
+    not a budget to fill as ``max_images`` is: a plan over it is cut down to it, the least
+    harmful views first, by a planner that fits a budget, and refused (NO_FEASIBLE_PLAN) from
+    one that does not."""
 
     @property
     def replanning(self) -> bool:
@@ -352,9 +357,10 @@ def validate_request(request: PlanRequest):
     if constraints.speed <= 0 or constraints.min_distance_to_proxy < 0:
         raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
                             "speed must be positive and min_distance_to_proxy non-negative")
-    if constraints.max_images < 0 or constraints.max_flight_time_s < 0:
+    if constraints.max_images < 0 or constraints.max_flight_time_s < 0 or request.max_mission_views < 0:
         raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
-                            "max_images and max_flight_time_s must be >= 0 (0 = no limit)")
+                            "max_images, max_flight_time_s and max_mission_views must be >= 0 "
+                            "(0 = no limit)")
     if request.replanning:
         if not PLANNERS[request.planner].replans:
             raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
@@ -515,6 +521,12 @@ def _clear_takeoff(views: ViewSet, home: np.ndarray, request: PlanRequest,
     return views
 
 
+def _over_the_mission(views: int, cap: int) -> str:
+    return (f"the plan needs {views} viewpoints, over the {cap} one mission may hold (the bridge's "
+            "max_items): give an optimising planner max_images, a sparser grid, or split it into "
+            "sorties (recon plan --battery-minutes)")
+
+
 def _flight_time(views: ViewSet, request: PlanRequest) -> tuple[np.ndarray, float, float]:
     """The path flown (constraints.flown_path: the take-off climb and the landing included,
     as the bridge flies them), its length and the estimated flight time."""
@@ -590,6 +602,13 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
                                 f"the plan needs {len(views)} images, over max_images "
                                 f"{constraints.max_images}: lower the overlap or fly higher")
         views = _trim(views, images_left, context, request, progress)
+    cap = request.max_mission_views
+    if cap and len(views) > cap:
+        if not entry.fits_budget:
+            raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN, _over_the_mission(len(views), cap))
+        views = _trim(views, cap, context, request, progress)
+    # What one flight may hold: the budget's images left, and the mission's ceiling.
+    limit = min([n for n in (images_left, cap) if n], default=0)
     progress.check_canceled()
 
     ordered, climbs, unreachable = reachable_tour(views, context, request, progress)
@@ -597,13 +616,13 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
     for _ in range(FLIGHT_TIME_ROUNDS):
         # The climbs over buildings are photos too, and the tour is what takes the time: a
         # planner that plans within the budget gives up views until the toured plan fits.
-        over_images = bool(constraints.max_images) and len(ordered) > images_left
+        over_images = bool(limit) and len(ordered) > limit
         over_time = bool(constraints.max_flight_time_s) and flight_time > constraints.max_flight_time_s
         if not (over_images or over_time) or not entry.fits_budget or len(views) <= 1:
             break
         keep = len(views) - 1
         if over_images:
-            keep = min(keep, len(views) - (len(ordered) - images_left))
+            keep = min(keep, len(views) - (len(ordered) - limit))
         if over_time:
             keep = min(keep, int(len(views) * 0.95 * constraints.max_flight_time_s / flight_time))
         views = _trim(views, max(1, keep), context, request, progress)
@@ -613,6 +632,9 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
         raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
                             f"estimated flight time {flight_time:.0f} s is over the limit of "
                             f"{constraints.max_flight_time_s:.0f} s")
+    if cap and len(ordered) > cap:
+        raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
+                            _over_the_mission(len(ordered), cap) + f" ({climbs} climbs over buildings)")
     if constraints.max_images and len(ordered) > images_left:
         raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
                             f"the plan needs {len(ordered)} images with the {climbs} climbs "

@@ -284,8 +284,8 @@ def resolve_device(device: str) -> str:
     an unreadable weights file)."""
     if device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
-    kind, _, index = device.partition(":")
-    if device != "cpu" and not (kind == "cuda" and (not index or index.isdigit())):
+    kind, colon, index = device.partition(":")
+    if device not in ("cpu", "cuda") and not (kind == "cuda" and colon and index.isdigit()):
         raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {device!r}")
     if kind == "cuda" and (not torch.cuda.is_available()
                            or int(index or 0) >= torch.cuda.device_count()):

@@ -182,19 +182,17 @@ def flown_tour(positions: np.ndarray, home: np.ndarray, unsafe_views: np.ndarray
 
 def _with_flown_tour(stats: dict, directory: Path, config: PlannerEvalConfig, planner: str,
                      predictor: str) -> dict:
-    """``stats`` of a run planned before the flown tour was recorded (its flight_time_s and
-    path_length_m are the planned tour's) with the flown tour's values, recomputed from the
+    """``stats`` with the flown tour's flight_time_s and path_length_m recomputed from the
     views flown (views.json, in flying order) and home, so that a resumed table does not mix
-    the two."""
-    if "planned_flight_time_s" in stats:
-        return stats
+    definitions: runs recorded before the flown tour was (theirs are the planned tour's, kept
+    as planned_*), or before it included the climb from the ground and the descent to it."""
     flown = load_views(directory / "views.json")
     request = plan_request(config, planner, predictor)
     length, flight_time = flown_tour(flown.positions, stats["home"], np.zeros(len(flown), bool),
                                      request.constraints.speed, request.photo_time_s)
-    return {**stats, "planned_flight_time_s": stats["flight_time_s"],
-            "planned_path_length_m": stats["path_length_m"], "flight_time_s": flight_time,
-            "path_length_m": length}
+    planned = {"planned_flight_time_s": stats.get("planned_flight_time_s", stats["flight_time_s"]),
+               "planned_path_length_m": stats.get("planned_path_length_m", stats["path_length_m"])}
+    return {**stats, **planned, "flight_time_s": flight_time, "path_length_m": length}
 
 
 def _percentiles(distances: np.ndarray) -> dict[str, float | None]:
@@ -385,6 +383,9 @@ def evaluate_planners(config: PlannerEvalConfig, out: Path) -> dict:
     scored = [run for run in runs if "error" not in run]
     if scored:
         _error_maps(out, scene, truth_samples, scored, config.threshold)
+    else:  # no map of an earlier evaluation left beside a table that has none
+        for kind in ("completeness", "accuracy"):
+            (out / f"{kind}_maps.png").unlink(missing_ok=True)
     # Each written whole, eval.json last: a report beside it is never older than it.
     partial = out / "report.partial.md"
     partial.write_text(report_markdown(report), encoding="utf-8")
@@ -417,8 +418,9 @@ def report_markdown(report: dict) -> str:
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for run in report["runs"]:
         if "error" in run:
+            message = " ".join(run["error"]["message"].split()).replace("|", "\\|")  # one cell
             lines.append(f"| {run['planner']} | {run['predictor']} | no plan: "
-                         f"{run['error']['code']}, {run['error']['message']} |" + " |" * 9)
+                         f"{run['error']['code']}, {message} |" + " |" * 9)
             continue
         accuracy = "/".join(cm(run["accuracy_m"][q]) for q in PERCENTILES)
         completeness = "/".join(cm(run["completeness_m"][q]) for q in PERCENTILES)
