@@ -47,9 +47,11 @@ def test_a_preflight_bag_replayed_through_the_graph_yields_a_proxy_and_a_safe_pl
         "ground_z": true_scene.ground_z,
         "sample_spacing": 3.0, "origin_latitude": origin[0], "origin_longitude": origin[1],
         "origin_altitude": origin[2]})
+    # No mission ceiling: this 40 m grid has 675 views, 10 more than one mission of the
+    # bridge's default 2,000 items holds (a flight would split it into sorties).
     planner = NodeProcess("view_planner_node.node", tmp_path / "view_planner.log", {
         "flight_altitude": 40.0, "front_overlap": 0.6, "side_overlap": 0.5,
-        "tour_time_limit_s": 0.3})
+        "tour_time_limit_s": 0.3, "max_mission_items": 0})
     node = rclpy.create_node("bag_replay_test")
     # Its own executor: the global one may still hold nodes of earlier test modules, whose
     # callbacks a global spin_once would serve instead of this node's.

@@ -131,7 +131,8 @@ def test_the_learned_predictor_plans_with_the_weights_file_it_is_given(isolated_
     from recon_interfaces.action import PlanAcquisition
 
     missing = tmp_path / "not_trained.pt"
-    answer = _plan_once(isolated_ros, tmp_path, {"weights": str(missing)},
+    # No mission ceiling: the grid would be refused for its size before the predictor loads.
+    answer = _plan_once(isolated_ros, tmp_path, {"weights": str(missing), "max_mission_items": 0},
                         planner="oblique", predictor="learned")
     assert answer.error_code == PlanAcquisition.Result.PREDICTOR_FAILED, answer.message
     assert str(missing) in answer.message, answer.message
