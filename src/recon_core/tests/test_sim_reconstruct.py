@@ -354,6 +354,16 @@ def test_rtk_flight_gives_accurate_sparse_and_dense_clouds(lab):
     assert np.median(centre_error) < 0.05
 
 
+def test_a_model_under_the_share_is_mapped_again_with_the_next_seed(lab):
+    first_run_enough, _ = lab["run"]("rtk")
+    assert first_run_enough.stats["mapper_attempts"] == 1
+    assert "mapper_failed" not in first_run_enough.stats
+    # The horizon view never registers, so no run can hold every image.
+    never_enough, _ = lab["run"]("rtk", dense=False, mapper_min_model_share=1.0, mapper_attempts=2)
+    assert never_enough.stats["mapper_attempts"] == 2 and never_enough.stats["mapper_failed"]
+    assert never_enough.num_registered == 0 and len(never_enough.sparse_points) == 0
+
+
 def test_dense_extent_crops_the_cloud_before_fusion(lab):
     full, _ = lab["run"]("rtk")
     extent = tuple(0.5 * np.asarray(lab["scene"].extent))  # the central quarter

@@ -86,6 +86,11 @@ class ReconstructionConfig:
     mapper_min_model_share: float = 0.3
     """With the mapper, the largest model must hold this share of the images (at least 3);
     otherwise the flight counts as failed to register."""
+    mapper_attempts: int = 3
+    """Runs of the incremental mapper, each with the next seed, until the largest model holds
+    ``mapper_min_model_share``: COLMAP's multi-threaded mapper is not deterministic, and one
+    tiny-preset oblique flight in about 20 test runs registered 15 of its 120 images (README,
+    "Format 5")."""
 
     # --- triangulation and bundle adjustment ----------------------------------------------------
     refinement_rounds: int = 3
@@ -752,14 +757,23 @@ def _map_poses(database: Path, folder: Path, workdir: Path, index_of_id: dict[in
     """Poses from the matches alone (COLMAP's incremental mapper; the largest model), then
     georeferenced by a similarity fit of its centres to the recorded ones. Images outside the
     model did not register: they are left out, as in a real flight. A largest model under
-    ``mapper_min_model_share`` of the images leaves an empty model (the flight failed)."""
-    options = _triangulation_options(config)
-    options.multiple_models = True
-    models = pycolmap.incremental_mapping(database, folder, workdir / "mapper", options)
-    largest = max(models.values(), key=lambda m: m.num_reg_images(), default=None)
-    registered = largest.num_reg_images() if largest is not None else 0
-    stats = {"mapper_models": len(models), "mapper_registered": registered}
-    if largest is None or registered < max(3, config.mapper_min_model_share * len(index_of_id)):
+    ``mapper_min_model_share`` of the images is mapped again with the next seed, up to
+    ``mapper_attempts`` runs; after the last, an empty model (the flight failed)."""
+    needed = max(3, config.mapper_min_model_share * len(index_of_id))
+    for attempt in range(max(1, config.mapper_attempts)):
+        options = _triangulation_options(config)
+        options.multiple_models = True
+        options.random_seed = config.seed + attempt
+        pycolmap.set_random_seed(config.seed + attempt)
+        shutil.rmtree(workdir / "mapper", ignore_errors=True)
+        models = pycolmap.incremental_mapping(database, folder, workdir / "mapper", options)
+        largest = max(models.values(), key=lambda m: m.num_reg_images(), default=None)
+        registered = largest.num_reg_images() if largest is not None else 0
+        if registered >= needed:
+            break
+    stats = {"mapper_models": len(models), "mapper_registered": registered,
+             "mapper_attempts": attempt + 1}
+    if largest is None or registered < needed:
         stats["mapper_failed"] = True
         return pycolmap.Reconstruction(), stats
     image_ids = sorted(largest.reg_image_ids())
