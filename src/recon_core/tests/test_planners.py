@@ -511,7 +511,7 @@ def test_parameters_are_typed_documented_and_validated():
     (dict(geofence=[(200.0, 200.0), (210.0, 200.0), (210.0, 210.0)]),
      PlanningErrorCode.NO_FEASIBLE_PLAN, "no viewpoints"),
     (dict(max_flight_time_s=5.0), PlanningErrorCode.NO_FEASIBLE_PLAN, "flight time"),
-    (dict(max_images=1), PlanningErrorCode.NO_FEASIBLE_PLAN, "no sample point from two views"),
+    (dict(max_images=1), PlanningErrorCode.NO_FEASIBLE_PLAN, "reconstructed only from two views"),
 ])
 @pytest.mark.parametrize("planner", ["smith2018", "zhou2020", "iterative"])
 def test_bad_requests_get_clear_codes(small, planner, change, code, words):
@@ -524,11 +524,7 @@ def test_bad_requests_get_clear_codes(small, planner, change, code, words):
     if "max_sweeps" in parameters and planner != "smith2018":  # the same fault in its own terms
         parameters = {"zhou2020": {"init_spacing": -1.0}, "iterative": {"max_iterations": -1}}[planner]
         words = next(iter(parameters))
-    if planner == "zhou2020" and words == "no sample point from two views":
-        # Its min-max rule also removes views that change no point's value (one view alone
-        # triangulates nothing), so a budget too small leaves it nothing to propose.
-        words = "no viewpoints"
-    elif planner == "zhou2020" and "flight time" in words:
+    if planner == "zhou2020" and "flight time" in words:
         words = ""  # what it runs out of first varies (the code is what is asked)
     request = PlanRequest(camera=CAMERA, planner=planner, constraints=constraints,
                           parameters={**FAST[planner], **parameters}, **change)

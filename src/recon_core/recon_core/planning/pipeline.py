@@ -580,6 +580,11 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
     request = with_takeoff_home(request, context)
     _validate_home(request, context)
     constraints = request.constraints
+    images_left = constraints.max_images - flown_count(request) if constraints.max_images else 0
+    if constraints.max_images == 1 and not request.flown:  # with photos taken, one can pair
+        raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
+                            "max_images 1 leaves one image, and a point is reconstructed only "
+                            "from two views or more")
     try:
         proposal = entry.plan(context, request, config, progress)
     except ValueError as error:
@@ -595,7 +600,6 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
         raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
                             f"all {len(proposal)} proposed viewpoints violate the constraints "
                             f"(first: {'; '.join(report.reasons(0))})")
-    images_left = constraints.max_images - flown_count(request) if constraints.max_images else 0
     if constraints.max_images and len(views) > images_left:
         if not entry.fits_budget:
             raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
