@@ -89,6 +89,20 @@ def _xyz_arg(text: str) -> tuple[float, float, float]:
     return tuple(parts)
 
 
+def _check_replaceable(out: Path) -> None:
+    """ValueError unless ``out`` is new, empty or an earlier plan (it holds summary.json):
+    the plan replaces the folder whole, and must not delete a folder the user keeps other
+    things in (``--out .`` or ``--out ~`` by a slip)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a plan folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / "summary.json").is_file():
+        raise ValueError(f"--out {out} holds files that are not a plan (no summary.json); "
+                         "a plan replaces its folder whole: give a new or an earlier plan's folder")
+    if out.is_dir() and Path.cwd().resolve().is_relative_to(out.resolve()):
+        raise ValueError(f"--out {out} is the current directory or above it")
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     import dataclasses
     import shutil
@@ -103,6 +117,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     from recon_core.planning.pipeline import validate_request
     from recon_core.planning.tour import TourConfig
 
+    _check_replaceable(args.out)
     parameters = {}
     try:
         if args.params_file is not None:

@@ -269,6 +269,41 @@ def test_a_planner_evaluates_learned_images_incrementally(tmp_path, preflight):
     assert np.abs(evaluator.values - spatial.values).max() > 0.01  # the images count
 
 
+def test_maps_over_the_memory_limit_are_too_large_for_the_service_and_a_planner(
+        tmp_path, preflight, monkeypatch):
+    """The pre-flight maps' memory guard answers TOO_LARGE; inside a planner, the error is the
+    plan's PREDICTOR_FAILED with the reason, not an internal error."""
+    from recon_core.errors import PlanningError, PlanningErrorCode
+    from recon_core.planning import PlanRequest, plan_acquisition
+    from recon_core.planning.constraints import FlightConstraints
+    from recon_core.planning.pipeline import PlanningContext
+    from recon_core.prediction import predictors
+
+    scene, views, images, _, samples = preflight
+    weights = tmp_path / "learned_images.pt"
+    _write_image_weights(weights)
+    held = ib.feature_map_bytes(len(images), CAMERA.width, CAMERA.height)
+    monkeypatch.setattr(predictors, "MAX_FEATURE_MAP_BYTES", held - 1)
+    context = PlanningContext(scene.mesh, samples, options=PredictorOptions(image_weights=str(weights)),
+                              preflight=ib.PreflightImages(views, images))
+    flight = views.subset(np.arange(0, len(views), 2))
+    visibility = compute_visibility(samples.positions, samples.normals, flight, context.caster)
+    with pytest.raises(PredictionError) as caught:
+        context.predictor("learned_images").predict(samples.positions, samples.normals, flight,
+                                                    visibility)
+    assert caught.value.code == PredictionErrorCode.TOO_LARGE and "GiB" in caught.value.message
+    request = PlanRequest(camera=CAMERA, planner="zhou2020", predictor="learned_images",
+                          constraints=FlightConstraints(min_altitude=5.0, max_altitude=80.0),
+                          parameters={"init_spacing": 10.0})
+    with pytest.raises(PlanningError) as planned:
+        plan_acquisition(context, request)
+    assert planned.value.code == PlanningErrorCode.PREDICTOR_FAILED
+    assert "TOO_LARGE" in planned.value.message
+    monkeypatch.setattr(predictors, "MAX_FEATURE_MAP_BYTES", held)  # at the limit: answered
+    assert np.isfinite(context.predictor("learned_images").predict(
+        samples.positions, samples.normals, flight, visibility)).all()
+
+
 def test_photos_appended_to_the_preflight_get_maps_of_their_own_only(tmp_path, preflight):
     """A re-plan joins in-flight photos to the pre-flight images: the predictor (shared by the
     re-plan's context) computes feature maps for the new photos alone, and predicts what a

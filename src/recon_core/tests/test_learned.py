@@ -84,6 +84,26 @@ def test_weights_round_trip_and_bad_files(tmp_path):
         torch.save(payload | change, tmp_path / "changed.pt")
         with pytest.raises(learned.LearnedModelError, match=message):
             learned.load_weights(tmp_path / "changed.pt")
+    network = payload["network"]
+    for change, message in ((dict(max_views=0), "max_views must be >= 1"),
+                            (dict(heads=network["width"] + 1), "not a multiple of heads"),
+                            (dict(num_features=NUM_FEATURES + 1), "but this code computes"),
+                            (dict(dropout=1.5), "outside")):
+        torch.save(payload | {"network": network | change}, tmp_path / "bad_network.pt")
+        with pytest.raises(learned.LearnedModelError, match=message):
+            learned.load_weights(tmp_path / "bad_network.pt")
+    renamed = payload | {"feature_names": list(reversed(payload["feature_names"]))}
+    torch.save(renamed, tmp_path / "renamed.pt")
+    with pytest.raises(learned.LearnedModelError, match="but this code computes"):
+        learned.load_weights(tmp_path / "renamed.pt")
+    scales = payload["target_scales"]
+    for change, message in ((dict(transform="sqrt"), "transform 'sqrt'"),
+                            (dict(std=0.0), "the std positive"),
+                            (dict(mean=float("nan")), "must be finite")):
+        bad_scales = scales | {"accuracy": scales["accuracy"] | change}
+        torch.save(payload | {"target_scales": bad_scales}, tmp_path / "bad_scale.pt")
+        with pytest.raises(learned.LearnedModelError, match=message):
+            learned.load_weights(tmp_path / "bad_scale.pt")
     diverged = {**payload, "state_dict": dict(payload["state_dict"])}
     name = next(iter(diverged["state_dict"]))
     diverged["state_dict"][name] = torch.full_like(diverged["state_dict"][name], float("inf"))

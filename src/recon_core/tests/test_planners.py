@@ -2,6 +2,7 @@
 share, planner parameters, and safe tours, on tiny synthetic scenes."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -492,8 +493,12 @@ def test_parameters_are_typed_documented_and_validated():
         assert lines and all(line.split(": ", 1)[1] for line in lines), name  # every field documented
     with pytest.raises(ValueError, match="unknown parameter 'nope'.*points_per_iteration"):
         build_config(config_type, {"nope": 1}, planner="iterative")
-    with pytest.raises(ValueError, match="must be an integer"):
-        build_config(config_type, {"max_iterations": "many"})
+    for not_an_integer in ("many", math.inf, -math.inf, math.nan, 2.5):
+        with pytest.raises(ValueError, match="must be an integer"):
+            build_config(config_type, {"max_iterations": not_an_integer})
+    assert parse_assignments(["max_iterations=.inf"]) == {"max_iterations": math.inf}
+    with pytest.raises(ValueError, match="must be an integer"):  # as the CLI would pass it
+        build_config(config_type, parse_assignments(["max_iterations=.inf"]))
     with pytest.raises(ValueError, match="must be a number"):
         build_config(config_type, {"target": True})
     with pytest.raises(ValueError, match="views_per_point"):

@@ -42,6 +42,10 @@ def test_plan_iterative_within_the_image_budget_writes_per_point_values(tmp_path
     assert np.mean(values["values"]) == np.float64(summary["mean_reconstructability"])
     assert (out / "plan.png").stat().st_size > 0
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no staging left
+    again = run_cli("plan", "--proxy", tmp_path / "proxy.ply", "--planner", "oblique",
+                    "--spacing", 6, "--tour-time", 0.2, "--out", out)  # an earlier plan is replaced
+    assert again.returncode == 0, again.stderr
+    assert json.loads((out / "summary.json").read_text())["planner"] == "oblique"
 
 
 def test_plan_with_a_missing_weights_file_names_it_and_writes_nothing(tmp_path):
@@ -79,6 +83,14 @@ def test_plan_bad_parameters_fail_cleanly_and_write_nothing(tmp_path):
     assert done.returncode == 2 and "error NO_FEASIBLE_PLAN" in done.stderr and "flight time" in done.stderr
     assert not out.exists() and sorted(tmp_path.iterdir()) == [tmp_path / "empty.ply",
                                                                tmp_path / "proxy.ply"]
+    kept = tmp_path / "notes"  # a folder that is not a plan is never replaced
+    kept.mkdir()
+    (kept / "mine.txt").write_text("keep")
+    for folder in (kept, tmp_path / "proxy.ply"):
+        done = run_cli("plan", "--proxy", tmp_path / "proxy.ply", "--planner", "oblique",
+                       "--spacing", 6, "--out", folder)
+        assert done.returncode == 2 and "not a plan" in done.stderr, done.stderr
+    assert (kept / "mine.txt").read_text() == "keep" and (tmp_path / "proxy.ply").stat().st_size > 0
 
 
 def test_plan_that_fails_while_writing_leaves_nothing_that_looks_complete(tmp_path):

@@ -373,7 +373,7 @@ class ViewPlannerNode(Node):
                           + ("" if plan.covered_fraction is None else
                              f", {100 * plan.covered_fraction:.0f} % of the sample points seen "
                              "from two views"))
-        result.planning_time_s = time.perf_counter() - started
+        result.planning_time_s = plan.planning_time_s
         result.path_length_m, result.flight_time_s = plan.path_length_m, plan.flight_time_s
         result.mean_reconstructability = plan.mean_reconstructability
         result.p10_reconstructability = plan.p10_reconstructability

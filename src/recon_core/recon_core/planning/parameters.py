@@ -75,7 +75,8 @@ def _convert(name: str, kind: type, value: object) -> object:
             return value
         raise ValueError(f"parameter {name!r} must be true or false, got {value!r}")
     if kind is int:
-        if isinstance(value, bool) or not isinstance(value, int | float) or value != int(value):
+        if (isinstance(value, bool) or not isinstance(value, int | float)
+                or not math.isfinite(value) or value != int(value)):
             raise ValueError(f"parameter {name!r} must be an integer, got {value!r}")
         return int(value)
     if kind is float:

@@ -589,6 +589,9 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
         proposal = entry.plan(context, request, config, progress)
     except ValueError as error:
         raise PlanningError(PlanningErrorCode.INVALID_REQUEST, str(error)) from None
+    except PredictionError as error:  # e.g. pre-flight maps too large for learned_images
+        raise PlanningError(PlanningErrorCode.PREDICTOR_FAILED,
+                            f"{request.predictor} ({error.code.name}): {error.message}") from None
     progress.check_canceled()
 
     report = _check_safety(context.safety, proposal.positions, constraints, progress)

@@ -20,6 +20,7 @@ normalisation, the state dict and a free-form training record.
 from __future__ import annotations
 
 import dataclasses
+import math
 import pickle
 import zipfile
 from dataclasses import dataclass
@@ -254,13 +255,40 @@ def model_from_payload(payload: dict, path: Path, device: str = "cpu") -> Learne
         raise LearnedModelError(f"{path} has weights format {payload.get('format_version')}; "
                                 f"this code reads format {WEIGHTS_FORMAT_VERSION}")
     try:
-        net = SpatialNet(NetworkConfig(**payload["network"]))
-        net.load_state_dict(payload["state_dict"])
+        config = NetworkConfig(**payload["network"])
         scales = {name: TargetScale(**payload["target_scales"][name]) for name in TARGETS}
-    except (KeyError, TypeError, RuntimeError) as error:
+        check_network(config, scales, payload.get("feature_names"))
+        net = SpatialNet(config)
+        net.load_state_dict(payload["state_dict"])
+    except (KeyError, TypeError, RuntimeError, ValueError) as error:
         raise LearnedModelError(f"{path} does not hold a usable network: {error}") from None
     require_finite(net, path)
     return LearnedModel(net.to(device).eval(), scales, dict(payload.get("training", {})))
+
+
+TARGET_TRANSFORMS = ("log", "identity", "logistic")
+
+
+def check_network(config: NetworkConfig, scales: dict[str, TargetScale], feature_names) -> None:
+    """ValueError for settings no network of this code can have, so that a hand-edited or
+    foreign weights file is refused when it is loaded, not at its first prediction (or, with
+    max_views 0, by answering every point as unseen)."""
+    if config.num_features != NUM_FEATURES or list(feature_names or []) != list(FEATURE_NAMES):
+        raise ValueError(f"features {feature_names} ({config.num_features}), but this code "
+                         f"computes {list(FEATURE_NAMES)}")
+    if min(config.width, config.heads, config.feedforward, config.max_views) < 1:
+        raise ValueError("width, heads, feedforward and max_views must be >= 1")
+    if config.width % config.heads:
+        raise ValueError(f"width {config.width} is not a multiple of heads {config.heads}")
+    if not 0.0 <= config.dropout < 1.0:
+        raise ValueError(f"dropout {config.dropout} is outside [0, 1)")
+    for name, scale in scales.items():
+        if scale.transform not in TARGET_TRANSFORMS:
+            raise ValueError(f"target {name}: transform {scale.transform!r} is not one of "
+                             f"{TARGET_TRANSFORMS}")
+        if not (math.isfinite(scale.mean) and math.isfinite(scale.std) and scale.std > 0):
+            raise ValueError(f"target {name}: mean {scale.mean} and std {scale.std} must be "
+                             "finite, the std positive")
 
 
 def require_finite(net: nn.Module, path) -> None:
