@@ -260,8 +260,10 @@ def test_unusable_weights_are_answered_with_a_code_and_the_server_stays_up(isola
             assert future.done(), "no answer within 60 s"
             return future.result()
 
-        for _ in range(2):  # asked again: the same answer, not a crash on a half-made predictor
-            answer = call("learned")
+        # Said at start, before any request: the default predictor's weights are read then.
+        assert "default_predictor learned:" in server.output() and words in server.output()
+        for name in ("learned", "learned", ""):  # again: the same answer, not a crash on a
+            answer = call(name)                 # half-made predictor; "": the default, learned
             assert answer.error_code == PredictReconstructability.Response.MODEL_UNAVAILABLE, answer.message
             assert words in answer.message and str(weights) in answer.message
         assert call("smith").error_code == PredictReconstructability.Response.OK

@@ -184,3 +184,14 @@ def test_a_bad_predictor_option_stops_the_node_at_start_with_the_reason(isolated
         node.stop()
     assert node.process.returncode != 0
     assert "target must be one of ('completeness', 'accuracy'), got 'beauty'" in node.output()
+
+
+@pytest.mark.parametrize("module", ["view_planner_node.node", "recon_predictor_node.node"])
+def test_an_unregistered_default_predictor_stops_the_node_at_start(isolated_ros, tmp_path, module):
+    node = NodeProcess(module, tmp_path / "node.log", {"default_predictor": "oracle"})
+    try:
+        node.process.wait(60)
+    finally:
+        node.stop()
+    assert node.process.returncode != 0
+    assert "'oracle'" in node.output() and "registered" in node.output(), node.output()

@@ -85,7 +85,16 @@ class ReconPredictorNode(Node):
         except ValueError as error:
             raise SystemExit(f"recon_predictor: {error}") from None
         self.default_predictor = p("default_predictor", "").value or default_predictor()
+        if self.default_predictor not in PREDICTORS:
+            raise SystemExit(f"recon_predictor: default_predictor {self.default_predictor!r} is "
+                             f"not registered; registered: {sorted(PREDICTORS)}")
         self.engine = PredictionEngine(visibility=visibility, limits=limits, options=options)
+        try:  # its weights read now: a bad file is said at start, not at the first request
+            self.engine.predictor(self.default_predictor)
+        except PredictionError as error:
+            self.get_logger().error(f"default_predictor {self.default_predictor}: {error.message}; "
+                                    f"requests for it are answered {error.code.name} (code "
+                                    f"{int(error.code)}) until the file is fixed")
         preflight_dir = p("preflight_dir", "").value
         self.preflight = None
         if preflight_dir:
