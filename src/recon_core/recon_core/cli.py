@@ -375,14 +375,15 @@ def cmd_eval_predictor(args: argparse.Namespace) -> int:
     error_map = args.out.with_name(args.out.stem + "_error_map.png")
     result = evaluate_predictor(args.dataset, args.weights, split=args.split, device=args.device,
                                 plot=args.out.with_suffix(".png"), error_map=error_map,
-                                image_weights=args.image_weights)
+                                image_weights=args.image_weights, precision=args.precision)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1), encoding="utf-8")
     args.out.with_suffix(".md").write_text(summary_table(result), encoding="utf-8")
     for target, mean in result["mean"].items():
         rho = mean["spearman"]
         images = "" if rho["learned_images"] is None else f", learned_images {rho['learned_images']:.3f}"
-        print(f"{target}: {mean['n_rows']} rows, mean Spearman learned {rho['learned']:.3f}{images}, "
+        print(f"{target}: {mean['n_rows']} rows, mean Spearman learned ({result['precision']}) "
+              f"{rho['learned']:.3f}{images}, "
               f"smith {rho['smith']:.3f}, visible_count {rho['visible_count']:.3f}")
     if result["image_weights"] is None:
         print("learned_images: not evaluated; name the image branch trained on these weights with "
@@ -606,6 +607,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      "on them)")
     eval_predictor.add_argument("--split", choices=["test", "train", "all"], default="test")
     eval_predictor.add_argument("--device", default="auto")
+    eval_predictor.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
+                                help="the spatial network's, as recon_predictor serves it (auto: "
+                                     "bf16 where the CPU has native bf16, else fp32)")
     eval_predictor.add_argument("--out", type=Path, required=True,
                                 help="eval.json (next to it: its tables as .md, the hexbins as "
                                      ".png and an error map of one file as _error_map.png)")

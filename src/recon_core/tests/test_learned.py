@@ -276,3 +276,22 @@ def test_auto_precision_takes_bf16_where_the_cpu_has_native_bf16(flags, fast):
     cpuinfo = f"processor\t: 0\nmodel name\t: some cpu amx_bf16 avx512_bf16\nflags\t\t: {flags}\n"
     assert learned.cpu_has_fast_bf16(cpuinfo) is fast  # the model name's words do not count
     assert learned.cpu_has_fast_bf16(cpuinfo.replace("flags", "bugs")) is False
+
+
+def test_the_evaluation_means_are_not_swamped_by_a_baseline_near_zero():
+    from recon_core.learning.evaluate import _means
+
+    def row(learned_rho, smith, count, images=None):
+        return {"target": "accuracy", "spearman": {"learned": learned_rho, "learned_images": images,
+                                                   "smith": smith, "visible_count": count}}
+
+    means = _means([row(0.3, 1e-6, 0.1, 0.4), row(0.3, 0.2, float("nan"))])["accuracy"]
+    assert means["spearman"]["learned"] == pytest.approx(0.3)
+    # (0.3 + 0.1) / 2 = 0.2 over a mean |smith| of 0.1: 2.0, not the 1.5e5 of per-row ratios.
+    assert means["increase_over_smith"]["absolute"] == pytest.approx(0.2, abs=1e-5)
+    assert means["increase_over_smith"]["relative"] == pytest.approx(2.0, rel=1e-4)
+    assert means["increase_over_visible_count"] == {"absolute": pytest.approx(0.2),
+                                                    "relative": pytest.approx(2.0)}  # NaN row left out
+    assert means["learned_images_rows"] == 1
+    assert means["learned_images_increase"]["learned"]["absolute"] == pytest.approx(0.1)
+    assert means["learned_images_increase"]["visible_count"]["relative"] == pytest.approx(3.0)

@@ -188,10 +188,11 @@ def test_eval_predictor_on_the_test_split_beats_chance(trained, tmp_path, capsys
     dataset, run, _, _ = trained
     out = tmp_path / "eval.json"
     assert main(["eval", "predictor", "--dataset", str(dataset), "--weights", str(run / WEIGHTS),
-                 "--out", str(out)]) == 0
+                 "--precision", "fp32", "--out", str(out)]) == 0
     # Other weights than the shipped ones bring no image branch: the empty column is explained.
     assert "learned_images: not evaluated; name the image branch" in capsys.readouterr().out
     result = json.loads(out.read_text())
+    assert result["precision"] == "fp32"
     assert {r["scene"] for r in result["rows"]} == {"houses_c"}
     assert {r["target"] for r in result["rows"]} == {"accuracy", "completeness"}
     for row in result["rows"]:

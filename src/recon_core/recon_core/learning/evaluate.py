@@ -26,7 +26,14 @@ from recon_core.prediction.image_branch import (
     predict_with_images,
     read_rgb,
 )
-from recon_core.prediction.learned import TARGETS, load_weights, predict_points, resolve_device
+from recon_core.prediction.learned import (
+    TARGETS,
+    cast_for_precision,
+    load_weights,
+    predict_points,
+    resolve_device,
+    resolve_precision,
+)
 from recon_core.prediction.models import SHIPPED_IMAGE_WEIGHTS, SHIPPED_WEIGHTS
 
 BASELINES = ("smith", "visible_count")
@@ -37,12 +44,14 @@ ACCURACY_LEVELS = ("fine", "inter")
 def evaluate_predictor(dataset: Path, weights: Path | None = None, split: str = "test",
                        device: str = "auto", batch_size: int = 2048,
                        plot: Path | None = None, error_map: Path | None = None,
-                       image_weights: Path | None = None) -> dict:
+                       image_weights: Path | None = None, precision: str = "auto") -> dict:
     """{"rows": [...], "mean": {target: {...}}} (schema in the module docstring). ``plot``: the
     hexbins of predicted against true; ``error_map``: the completeness of one file (its first
     Fine proxy, else its first file) on the proxy, true, learned and Smith, seen from above.
     ``image_weights``: a learned_images file (default: the shipped one, when it ships and
-    ``weights`` is the shipped spatial network too, so both columns share one)."""
+    ``weights`` is the shipped spatial network too, so both columns share one). ``precision``:
+    the spatial network's, as recon_predictor serves it (auto: bf16 where the CPU has native
+    bf16, else fp32); the image branch runs in fp32, as served."""
     device = resolve_device(device)
     model = load_weights(Path(weights or SHIPPED_WEIGHTS), device)
     if image_weights is None and weights is None and SHIPPED_IMAGE_WEIGHTS.is_file():
@@ -55,6 +64,8 @@ def evaluate_predictor(dataset: Path, weights: Path | None = None, split: str = 
                              f"{weights or SHIPPED_WEIGHTS}: learned and learned_images would not "
                              "share one, and their difference would mean nothing")
         images = ImageColumn(Path(dataset), image_model, batch_size, device)
+    precision = resolve_precision(precision, device)
+    net = cast_for_precision(model.net, precision)
     manifest = read_manifest(Path(dataset))
     entries = [e for e in manifest["samples"] if split == "all" or e["split"] == split]
     if not entries:
@@ -68,7 +79,7 @@ def evaluate_predictor(dataset: Path, weights: Path | None = None, split: str = 
     mapped = next((e for e in entries if e["level"] == "fine"), entries[0])
     for entry in tqdm(entries, desc="sample files", leave=False):
         sample = read_sample_file(Path(dataset), entry)
-        outputs = predict_points(model.net, sample.points, sample.normals, sample.views,
+        outputs = predict_points(net, sample.points, sample.normals, sample.views,
                                  sample.visibility, batch_size, device)
         for column, target in enumerate(TARGETS):
             truth = sample.accuracy if target == "accuracy" else sample.completeness
@@ -95,7 +106,7 @@ def evaluate_predictor(dataset: Path, weights: Path | None = None, split: str = 
         _hexbins(plot, pairs)
     return {"dataset": str(dataset), "split": split, "weights": str(weights or SHIPPED_WEIGHTS),
             "image_weights": str(image_weights) if image_weights else None,
-            "rows": rows, "mean": _means(rows)}
+            "precision": precision, "rows": rows, "mean": _means(rows)}
 
 
 def _same_network(first, second) -> bool:
@@ -133,32 +144,43 @@ class ImageColumn:
 
 
 def _means(rows: list[dict]) -> dict:
-    """Per target: mean Spearman of each predictor, and learned's mean absolute and relative
-    increase over each baseline (relative = increase / |baseline|, per row, then averaged)."""
+    """Per target: mean Spearman of each predictor, and the mean absolute and relative increase
+    of learned over each baseline, and of learned_images over learned and each baseline on the
+    rows that have it. Relative = mean increase / mean |baseline| over the same rows: a ratio
+    per row would let one baseline near 0 (accuracy's) swamp the mean, or flip its sign."""
     means = {}
     for target in TARGETS:
         chosen = [r["spearman"] for r in rows if r["target"] == target]
         if not chosen:
             continue
         learned = np.array([r["learned"] for r in chosen], dtype=float)
-        with_images = [r for r in chosen if r["learned_images"] is not None]
         entry = {"n_rows": len(chosen), "spearman": {"learned": float(np.nanmean(learned)),
                                                      "learned_images": None}}
-        if with_images:  # over the rows that have it, and its gain over learned on those rows
-            gain = [r["learned_images"] - r["learned"] for r in with_images]
-            entry["spearman"]["learned_images"] = float(np.nanmean([r["learned_images"]
-                                                                    for r in with_images]))
-            entry["learned_images_rows"] = len(with_images)
-            entry["increase_of_learned_images_over_learned"] = float(np.nanmean(gain))
         for baseline in BASELINES:
             values = np.array([r[baseline] for r in chosen], dtype=float)
             entry["spearman"][baseline] = float(np.nanmean(values))
-            increase = learned - values
-            entry[f"increase_over_{baseline}"] = {
-                "absolute": float(np.nanmean(increase)),
-                "relative": float(np.nanmean(increase / np.maximum(np.abs(values), 1e-9)))}
+            entry[f"increase_over_{baseline}"] = _increase(learned, values)
+        with_images = [r for r in chosen if r["learned_images"] is not None]
+        if with_images:  # over the rows that have it
+            images = np.array([r["learned_images"] for r in with_images], dtype=float)
+            entry["spearman"]["learned_images"] = float(np.nanmean(images))
+            entry["learned_images_rows"] = len(with_images)
+            entry["learned_images_increase"] = {
+                name: _increase(images, np.array([r[name] for r in with_images], dtype=float))
+                for name in ("learned", *BASELINES)}
         means[target] = entry
     return means
+
+
+def _increase(values: np.ndarray, baseline: np.ndarray) -> dict:
+    """Mean absolute increase of ``values`` over ``baseline`` (rows where both are finite),
+    and that divided by the baseline's mean magnitude over those rows."""
+    both = np.isfinite(values) & np.isfinite(baseline)
+    if not both.any():
+        return {"absolute": None, "relative": None}
+    absolute = float(np.mean(values[both] - baseline[both]))
+    scale = float(np.mean(np.abs(baseline[both])))
+    return {"absolute": absolute, "relative": absolute / scale if scale > 0 else None}
 
 
 PREDICTOR_COLUMNS = ("learned", "learned_images") + BASELINES
