@@ -471,3 +471,20 @@ def test_a_leg_across_the_gap_of_a_u_shaped_fence_is_unsafe_for_planner_and_brid
                                [35.0, 30.0, 40.0]]), np.stack([gimbal_to_optical(0.0, -90.0)] * 4),
                      views.camera)
     assert validate_mission(around, MissionLimits(constraints), safety) == []  # along the U
+
+
+def test_a_leg_through_a_thin_wall_between_its_clearance_samples_is_unsafe():
+    """A 10 cm wall crossed 0.7 m from the nearest points the clearance is tested at (every
+    2 m): with a clearance of 0.3 m no sample is too close, and only the leg's own ray sees
+    it go through."""
+    ground = trimesh.creation.box((200, 200, 1)).apply_translation([0, 0, -0.5])
+    wall = trimesh.creation.box((0.1, 40.0, 40.0)).apply_translation([-0.3, 0.0, 20.0])
+    safety = SafetyChecker(trimesh.util.concatenate([ground, wall]))
+    constraints = FlightConstraints(min_altitude=5.0, max_altitude=120.0, min_distance_to_proxy=0.3,
+                                    geofence=[])
+    through = np.array([[-1.0, 0.0, 20.0], [2.0, 0.0, 20.0]])
+    beside = np.array([[2.0, 0.0, 20.0], [2.0, 3.0, 20.0]])  # along the wall, 2.3 m from it
+    assert safety.check(np.vstack([through, beside]), constraints).ok.all()
+    assert safety.legs_ok(through[:1], through[1:], constraints).tolist() == [False]
+    assert safety.legs_ok(beside[:1], beside[1:], constraints).tolist() == [True]
+    assert safety.unsafe_legs(np.vstack([through, beside[1:]]), constraints).tolist() == [0]

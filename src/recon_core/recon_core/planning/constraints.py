@@ -277,9 +277,22 @@ class SafetyChecker:
         bad = self._index.closer_than(points, constraints.min_distance_to_proxy + margin)
         bad |= self._outside_fence(points, constraints)
         bad[~bad] = self.inside(points[~bad])
-        ok = np.ones(len(starts), dtype=bool)
+        ok = ~self._crosses_surface(starts, ends)
         ok[np.unique(leg[bad])] = False
         return ok
+
+    def _crosses_surface(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        """True where the straight leg start -> end meets the proxy's surface. The samples
+        every ``step_m`` test the clearance around points; under a clearance of half the step,
+        a leg could pass through a thin wall or a roof's slab between two of them."""
+        vectors = ends - starts
+        length = np.linalg.norm(vectors, axis=1)
+        crosses = np.zeros(len(starts), dtype=bool)
+        moving = length > 1e-9
+        if moving.any():
+            crosses[moving] = self.caster.occluded(starts[moving], vectors[moving] / length[moving, None],
+                                                   length[moving])
+        return crosses
 
     def clearance(self, positions: np.ndarray) -> np.ndarray:
         """Distance (m) from each position to the nearest point of the proxy surface."""
@@ -315,9 +328,10 @@ class SafetyChecker:
 
     def unsafe_legs(self, positions: np.ndarray, constraints: FlightConstraints,
                     step_m: float = 2.0) -> np.ndarray:
-        """Indices i of the legs positions[i] -> positions[i + 1] that pass inside the proxy,
-        closer to it than the minimum distance, or outside the geofence: safe viewpoints can
-        still be joined by a line through a building or across a non-convex fence's edge."""
+        """Indices i of the legs positions[i] -> positions[i + 1] that pass inside the proxy or
+        through its surface, closer to it than the minimum distance, or outside the geofence:
+        safe viewpoints can still be joined by a line through a building or across a
+        non-convex fence's edge."""
         positions = np.asarray(positions, dtype=float).reshape(-1, 3)
         if len(positions) < 2:
             return np.zeros(0, dtype=np.int64)
@@ -328,7 +342,7 @@ class SafetyChecker:
         points = starts[leg] + fraction * (ends[leg] - starts[leg])
         bad = (self.clearance(points) < constraints.min_distance_to_proxy) | self.inside(points) \
             | self._outside_fence(points, constraints)
-        return np.unique(leg[bad])
+        return np.union1d(np.unique(leg[bad]), np.nonzero(self._crosses_surface(starts, ends))[0])
 
     @staticmethod
     def _outside_fence(points: np.ndarray, constraints: FlightConstraints) -> np.ndarray:
