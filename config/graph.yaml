@@ -35,8 +35,9 @@
     max_altitude: 120.0
     min_distance_to_proxy: 8.0
     speed: 8.0
-    # The bridge's max_items below: plans stay within one mission.
+    # The bridge's max_items and geofence below: plans stay within one mission it accepts.
     max_mission_items: 6000
+    geofence: [-400.0, -400.0, 400.0, -400.0, 400.0, 400.0, -400.0, 400.0]
 
 /mission_bridge:
   ros__parameters:

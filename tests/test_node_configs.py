@@ -52,3 +52,15 @@ def test_both_predicting_nodes_take_the_same_predictor_options():
 def test_declarations_are_found():
     assert {"mavlink_endpoint", "geofence", "autostart"} <= declared_parameters("mission_bridge")
     assert {"source_path", "crop_size"} <= declared_parameters("proxy_builder")
+
+
+def test_the_graph_plans_within_the_limits_its_bridge_accepts():
+    """view_planner and mission_bridge in config/graph.yaml share the altitude band, the
+    clearance, the fence and the mission size: a plan outside the bridge's would be refused
+    at upload, after the planning time was spent."""
+    sections = yaml.safe_load((REPO / "config" / "graph.yaml").read_text())
+    planner = sections["/view_planner"]["ros__parameters"]
+    bridge = sections["/mission_bridge"]["ros__parameters"]
+    for name in ("min_altitude", "max_altitude", "min_distance_to_proxy", "geofence"):
+        assert planner[name] == bridge[name], name
+    assert planner["max_mission_items"] == bridge["max_items"]

@@ -503,6 +503,11 @@ def test_parameters_are_typed_documented_and_validated():
         build_config(config_type, {"target": True})
     with pytest.raises(ValueError, match="views_per_point"):
         build_config(config_type, {"views_per_point": 50})
+    with pytest.raises(ValueError, match="candidate views per iteration"):  # not a memory error
+        build_config(config_type, {"points_per_iteration": 100_000, "candidates_per_point": 100})
+    build_config(config_type, {"points_per_iteration": 10_000, "candidates_per_point": 100})
+    with pytest.raises(ValueError, match="pushes"):  # not hours of pushing 1 mm at a time
+        build_config(PLANNERS["zhou2020"].config_type, {"push_step_m": 0.001})
     with pytest.raises(ValueError, match="mapping"):
         parse_parameters_text("[1, 2]")
     with pytest.raises(ValueError, match="name=value"):

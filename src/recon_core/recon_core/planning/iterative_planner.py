@@ -81,6 +81,10 @@ from recon_core.planning.pipeline import (
 from recon_core.planning.smith_planner import nadir_lawn_mower, safe_height
 from recon_core.planning.zhou_planner import flyable_aims
 
+MAX_CANDIDATES_PER_ITERATION = 1_000_000
+"""Candidate views drawn in one iteration (the default 60 x 24 is 1,440): their positions,
+safety and occlusion tests are held at once, about 1 KB each."""
+
 
 @dataclass
 class IterativeConfig:
@@ -149,6 +153,10 @@ class IterativeConfig:
                              "neighbours and max_iterations must be >= 1")
         if self.views_per_point > self.candidates_per_point:
             raise ValueError("views_per_point cannot exceed candidates_per_point")
+        if self.points_per_iteration * self.candidates_per_point > MAX_CANDIDATES_PER_ITERATION:
+            raise ValueError(f"points_per_iteration x candidates_per_point is over "
+                             f"{MAX_CANDIDATES_PER_ITERATION:,} candidate views per iteration, each "
+                             "tested for safety and visibility at once")
         if not 0 < self.min_view_distance <= self.max_view_distance:
             raise ValueError("need 0 < min_view_distance <= max_view_distance")
         if min(self.target, self.time_limit_s, self.adjust_evaluations, self.work_limit_points) < 0:

@@ -16,6 +16,9 @@ from recon_core.planning.evaluation import Pose
 from recon_core.planning.optimise import Budget, eliminate_redundant, target_for
 from recon_core.planning.pipeline import PlanningContext, PlanRequest, Progress, register_planner
 
+MAX_PUSH_STEPS = 100
+"""Most steps a view is pushed out along its normal (the default 30 m / 5 m is 6)."""
+
 
 @dataclass
 class Zhou2020Config:
@@ -44,6 +47,9 @@ class Zhou2020Config:
     def validate(self) -> None:
         if self.view_distance <= 0 or self.push_step_m <= 0:
             raise ValueError("view_distance and push_step_m must be positive")
+        if self.max_push_m > MAX_PUSH_STEPS * self.push_step_m:
+            raise ValueError(f"max_push_m / push_step_m is over {MAX_PUSH_STEPS} pushes (each tests "
+                             "every view still pending)")
         if min(self.init_spacing, self.max_push_m, self.target, self.time_limit_s,
                self.work_limit_points) < 0:
             raise ValueError("init_spacing, max_push_m, target, time_limit_s and "
