@@ -37,6 +37,7 @@
     speed: 8.0
     # The bridge's max_items and geofence below: plans stay within one mission it accepts.
     max_mission_items: 6000
+    max_leg_m: 500.0
     geofence: [-400.0, -400.0, 400.0, -400.0, 400.0, 400.0, -400.0, 400.0]
 
 /mission_bridge:
@@ -60,6 +61,7 @@
     # Geofence polygon as flat x0, y0, x1, y1, ... in map metres.
     geofence: [-400.0, -400.0, 400.0, -400.0, 400.0, 400.0, -400.0, 400.0]
     max_items: 6000
+    max_leg_m: 500.0
     export_dir: out/graph/mission
     firmware: px4
 

@@ -61,6 +61,6 @@ def test_the_graph_plans_within_the_limits_its_bridge_accepts():
     sections = yaml.safe_load((REPO / "config" / "graph.yaml").read_text())
     planner = sections["/view_planner"]["ros__parameters"]
     bridge = sections["/mission_bridge"]["ros__parameters"]
-    for name in ("min_altitude", "max_altitude", "min_distance_to_proxy", "geofence"):
+    for name in ("min_altitude", "max_altitude", "min_distance_to_proxy", "geofence", "max_leg_m"):
         assert planner[name] == bridge[name], name
     assert planner["max_mission_items"] == bridge["max_items"]

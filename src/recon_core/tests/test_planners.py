@@ -522,6 +522,8 @@ def test_parameters_are_typed_documented_and_validated():
      PlanningErrorCode.NO_FEASIBLE_PLAN, "no viewpoints"),
     (dict(max_flight_time_s=5.0), PlanningErrorCode.NO_FEASIBLE_PLAN, "flight time"),
     (dict(max_images=1), PlanningErrorCode.NO_FEASIBLE_PLAN, "reconstructed only from two views"),
+    (dict(max_leg_m=10.0), PlanningErrorCode.NO_FEASIBLE_PLAN, "over max_leg_m 10 m"),
+    (dict(max_leg_m=float("nan")), PlanningErrorCode.INVALID_REQUEST, "max_leg_m"),
 ])
 @pytest.mark.parametrize("planner", ["smith2018", "zhou2020", "iterative"])
 def test_bad_requests_get_clear_codes(small, planner, change, code, words):

@@ -37,6 +37,9 @@
     # mission may hold (3 MAVLink items each) is cut down to them, and a larger grid is refused
     # with NO_FEASIBLE_PLAN, since the bridge would refuse it; 0 = no limit.
     max_mission_items: 2000
+    # The mission bridge's max_leg_m: a plan with a longer straight leg (the take-off or
+    # return legs included) is refused with NO_FEASIBLE_PLAN; 0 = no limit.
+    max_leg_m: 500.0
     # The learned predictors run in-process, with the same options as recon_predictor's (give
     # both the same weights): weights file ("" = the shipped model), torch device (cpu, cuda,
     # auto), points per chunk, torch threads (0 = default), fp32, bf16 or auto, and which

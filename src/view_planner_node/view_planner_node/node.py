@@ -17,6 +17,7 @@ the pre-flight images of the image-aware predictor (README, "In-flight re-planni
 from __future__ import annotations
 
 import dataclasses
+import math
 import threading
 import time
 import traceback
@@ -88,6 +89,8 @@ def _or_default(value, default):
 PARAMETER_DESCRIPTIONS = {
     "max_mission_items": "the bridge's max_items: a plan over the viewpoints it allows is cut "
                          "down to them (optimising planners) or refused (0 = no limit)",
+    "max_leg_m": "the bridge's max_leg_m: a plan with a longer straight leg is refused "
+                 "(0 = no limit)",
     "default_predictor": "predictor for requests that leave theirs empty",
     "flight_altitude": "default oblique grid altitude (m)",
     "front_overlap": "default forward overlap (0..1)",
@@ -149,6 +152,9 @@ class ViewPlannerNode(Node):
         self.tour = TourConfig(time_limit_s=p("tour_time_limit_s", 0.8).value)
         self.geofence = polygon_from_flat(p("geofence", [0.0]).value)
         self.proxy_wait_s = p("proxy_wait_s", 60.0).value
+        self.max_leg_m = p("max_leg_m", MissionLimits.max_leg_m).value
+        if not (math.isfinite(self.max_leg_m) and self.max_leg_m >= 0):
+            raise SystemExit(f"view_planner: max_leg_m {self.max_leg_m} must be >= 0 (0 = no limit)")
         max_items = p("max_mission_items", MissionLimits.max_items).value
         # ArduPilot's missions hold one item more than PX4's (its home): the cap fits both.
         self.max_mission_views = (max_items - mission_item_count(0, "ardupilot")) // ITEMS_PER_VIEWPOINT
@@ -337,7 +343,8 @@ class ViewPlannerNode(Node):
                            constraints=constraints, grid=self.grid_defaults,
                            parameters={**defaults, **parameters},
                            home=np.array([goal.home.x, goal.home.y, goal.home.z]),
-                           tour=self.tour, max_mission_views=self.max_mission_views)
+                           tour=self.tour, max_mission_views=self.max_mission_views,
+                           max_leg_m=self.max_leg_m)
 
     def _execute(self, goal_handle):
         started = time.perf_counter()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -78,6 +79,9 @@ class PlanRequest:
     not a budget to fill as ``max_images`` is: a plan over it is cut down to it, the least
     harmful views first, by a planner that fits a budget, and refused (NO_FEASIBLE_PLAN) from
     one that does not."""
+    max_leg_m: float = 0.0
+    """Longest straight leg of the flight path the bridge accepts (its max_leg_m; 0 = none):
+    a plan with a longer one is refused (NO_FEASIBLE_PLAN) instead of at upload."""
 
     @property
     def replanning(self) -> bool:
@@ -357,10 +361,11 @@ def validate_request(request: PlanRequest):
     if constraints.speed <= 0 or constraints.min_distance_to_proxy < 0:
         raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
                             "speed must be positive and min_distance_to_proxy non-negative")
-    if constraints.max_images < 0 or constraints.max_flight_time_s < 0 or request.max_mission_views < 0:
+    if (min(constraints.max_images, constraints.max_flight_time_s, request.max_mission_views,
+            request.max_leg_m) < 0 or not math.isfinite(request.max_leg_m)):
         raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
-                            "max_images, max_flight_time_s and max_mission_views must be >= 0 "
-                            "(0 = no limit)")
+                            "max_images, max_flight_time_s, max_mission_views and max_leg_m must "
+                            "be finite and >= 0 (0 = no limit)")
     if request.replanning:
         if not PLANNERS[request.planner].replans:
             raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
@@ -647,6 +652,7 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
                             f"the plan needs {len(ordered)} images with the {climbs} climbs "
                             f"over buildings, over max_images {constraints.max_images}"
                             + (f" less the {flown_count(request)} taken" if request.flown else ""))
+    _check_leg_lengths(ordered, request)
     values, triangulated = _scored(context, request, ordered, progress)
     if triangulated == 0:
         raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
@@ -660,6 +666,22 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
     progress.report(progress.last_iteration + 1, len(ordered), result.mean_reconstructability,
                     result.p10_reconstructability)
     return result
+
+
+def _check_leg_lengths(ordered: ViewSet, request: PlanRequest) -> None:
+    """NO_FEASIBLE_PLAN when a leg of the checked flight path (constraints.flight_path, as
+    the bridge measures it) is over ``request.max_leg_m``."""
+    if not request.max_leg_m:
+        return
+    path = flight_path(ordered.positions, request.home,
+                       request.constraints.min_distance_to_proxy, request.start)
+    legs = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    if len(legs) and legs.max() > request.max_leg_m:
+        worst = int(legs.argmax())
+        raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
+                            f"leg {worst} of the flight path is {legs[worst]:.0f} m, over max_leg_m "
+                            f"{request.max_leg_m:.0f} m (the bridge's limit): take off nearer the "
+                            "area (home) or split it")
 
 
 def score_views(context: PlanningContext, request: PlanRequest, views: ViewSet,
