@@ -73,6 +73,8 @@ def _measure(config: learned.NetworkConfig, views_per_point: int, rng) -> dict:
             config, views_per_point) / 1e9
     row["smith_points_per_s"] = _rate(partial(smith_reconstructability, points, normals,
                                               views.positions, visibility), repeats=1)
+    for precision in ("fp32", "bf16"):  # the goal: never slower than smith (>= 1)
+        row[f"{precision}_over_smith"] = row[f"{precision}_points_per_s"] / row["smith_points_per_s"]
     return row
 
 
@@ -167,6 +169,8 @@ def run(results: dict) -> None:
             precision: _measure_training(configs["shipped"], 30, precision == "bf16")
             for precision in ("fp32", "bf16")}
         entry["learned_images_K30"] = _measure_images(rng)
+        # What recon_predictor serves by default here (precision auto) against smith at K = 30.
+        entry["served_over_smith_K30"] = entry["shipped"]["K30"][f"{entry['auto_precision']}_over_smith"]
     results["learned_predictor"] = entry
 
 
