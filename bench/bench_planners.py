@@ -38,9 +38,18 @@ GOAL_LIMIT_S = 600.0
 
 
 def evaluation_rates(context: PlanningContext, predictor: str, views: int = 200,
-                     edits: int = 40) -> dict:
+                     edits: int = 40, pair_updates: bool = True) -> dict:
     """Evaluations/s of one moved view: the incremental evaluator's try_edit vs predicting
-    every point again from a full visibility computation."""
+    every point again from a full visibility computation. ``pair_updates`` False: Smith's
+    affected points are predicted again instead of updated by the moved view's pairs."""
+    from recon_core.planning import evaluation
+
+    if not pair_updates:
+        default, evaluation.PAIR_UPDATE_MAX_VIEWS = evaluation.PAIR_UPDATE_MAX_VIEWS, 0
+        try:
+            return evaluation_rates(context, predictor, views, edits)
+        finally:
+            evaluation.PAIR_UPDATE_MAX_VIEWS = default
     rng = np.random.default_rng(0)
     points = context.samples.positions
 
@@ -98,6 +107,8 @@ def run(results: dict, blocks=BLOCKS_M, runs=RUNS, save=lambda results: None) ->
             "points": len(samples),
             "evaluation": {predictor: evaluation_rates(context, predictor)
                            for predictor in ("smith", "learned")}}
+        entry["evaluation"]["smith_repredicting"] = evaluation_rates(context, "smith",
+                                                                     pair_updates=False)
         save(results)
         for planner, predictor in runs:
             goal = block == 300.0 and (planner, predictor) == ("iterative", "learned")

@@ -77,6 +77,33 @@ def test_incremental_values_equal_a_prediction_from_scratch(small, predictor):
     assert 0 < evaluator.points_predicted - work < len(evaluator.points) / 2
 
 
+def test_smith_edits_are_updated_by_the_edited_views_pairs_alone(small):
+    """Smith's value is a sum over a point's pairs of views, so an edit of a few views changes
+    it by their pairs: the predictor is not run again, and the values stay those a prediction
+    from scratch gives (also where a point is left with one view, exactly 0)."""
+    rng = np.random.default_rng(9)
+    predictor = make_predictor("smith")
+    evaluator = IncrementalEvaluator(small.samples.positions, small.samples.normals, CAMERA,
+                                     small.caster, predictor)
+    slots = evaluator.add([random_pose(rng, small) for _ in range(10)])
+    runs = []
+    original = predictor.predict
+    predictor.predict = lambda *args: runs.append(1) or original(*args)
+    for step in range(24):
+        if step % 4 == 0:
+            slots += evaluator.add([random_pose(rng, small), random_pose(rng, small)])
+        elif step % 4 == 1:
+            evaluator.remove([slots.pop(int(rng.integers(len(slots)))) for _ in range(2)])
+        else:
+            index = int(rng.integers(len(slots)))
+            slots[index] = evaluator.move(slots[index], random_pose(rng, small))
+    assert runs == []
+    single = evaluator.views_per_point() == 1
+    assert single.any() and np.all(evaluator.values[single] == 0.0)
+    np.testing.assert_allclose(evaluator.values, evaluator.from_scratch(), rtol=1e-9, atol=1e-9)
+    assert runs == [1]  # from_scratch ran it
+
+
 # --- the planners -------------------------------------------------------------------------
 
 FAST = {

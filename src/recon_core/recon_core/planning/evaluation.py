@@ -14,6 +14,11 @@ those that see an affected point. That is exact for any predictor whose value at
 depends only on the views that see it (the heuristics and the learned predictor of the paper,
 section 4, whose per-point encoder sees only the point's visible views).
 
+A predictor whose value is a sum over each pair of a point's views (Smith's, which has
+``pair_terms``) is not run again for an edit of a few views: the affected points' values
+change by the edited views' pairs alone, 2K pair terms for a move at K views per point
+instead of K(K-1)/2 (10x faster at K = 31: README, "Benchmarks").
+
 Not cached: the learned network's per-(point, view) features and view-MLP outputs. Together
 they are 9-10 % of its time per point (1,024 points x 30 views on the 2-core AMD EPYC machine:
 features 9 ms and MLP 13 ms of 236 ms in bf16, 10 and 53 of 644 in fp32; README,
@@ -69,6 +74,9 @@ learned predictor on the 2-core build machine (1,358-6,070 points/s on planners'
 README "Learned predictor")."""
 CHECK_EVERY_VIEWS = 16
 """New views whose visibility is computed between two ``check`` calls."""
+PAIR_UPDATE_MAX_VIEWS = 4
+"""Edits of at most this many views update a pair-sum predictor (Smith's) by their pairs;
+larger ones (a dense start, a batch removal) predict their points again."""
 
 
 class IncrementalEvaluator:
@@ -261,6 +269,10 @@ class IncrementalEvaluator:
                 parts.append(self._predict(affected[start:start + PREDICT_CHUNK_POINTS], removed,
                                            added, added_seen))
             return np.concatenate(parts)
+        pair_terms = getattr(self.predictor, "pair_terms", None)
+        if pair_terms is not None and len(removed) + len(added) <= PAIR_UPDATE_MAX_VIEWS:
+            self.points_predicted += len(affected)
+            return self._pair_update(affected, removed, added, added_seen, pair_terms)
         mask = np.zeros(len(self.points), dtype=bool)
         mask[affected] = True
         point, slot = self.pairs()
@@ -289,3 +301,47 @@ class IncrementalEvaluator:
         self.points_predicted += len(affected)
         return self._unseen_zero(self.predictor.predict(self.points[affected], self.normals[affected],
                                                         views, visibility), visibility)
+
+    def _pair_update(self, affected: np.ndarray, removed: tuple[int, ...], added: tuple[Pose, ...],
+                     added_seen: tuple[np.ndarray, ...], pair_terms) -> np.ndarray:
+        """The values of a predictor that sums a term over each pair of a point's views
+        (Smith's): the current value less the pairs of the removed views, plus those of the
+        added ones. A move at K views per point computes 2K pair terms instead of K(K-1)/2."""
+        mask = np.zeros(len(self.points), dtype=bool)
+        mask[affected] = True
+        local = np.full(len(self.points), -1, dtype=np.int64)
+        local[affected] = np.arange(len(affected))
+        point, slot = self.pairs()
+        near = mask[point]
+        point, slot = point[near], slot[near]
+        kept = ~np.isin(slot, removed) if removed else np.ones(len(point), dtype=bool)
+        kept_point, kept_slot = point[kept], slot[kept]
+        positions = np.array(self._positions).reshape(-1, 3)
+        edited = [(positions[r], self._seen[r][mask[self._seen[r]]], -1.0) for r in removed]
+        edited += [(np.asarray(pose.position, dtype=float),
+                    np.asarray(seen, dtype=np.int64)[mask[np.asarray(seen, dtype=np.int64)]], 1.0)
+                   for pose, seen in zip(added, added_seen)]
+        values = self.values[affected].copy()
+        views_after = np.bincount(local[kept_point], minlength=len(affected))
+
+        def add_terms(pair_point: np.ndarray, first: np.ndarray, second: np.ndarray, sign: float):
+            if len(pair_point):
+                terms = pair_terms(self.points[pair_point], self.normals[pair_point], first, second)
+                values[:] += sign * np.bincount(local[pair_point], weights=terms,
+                                                minlength=len(affected))
+
+        for k, (position, seen, sign) in enumerate(edited):
+            sees = np.zeros(len(self.points), dtype=bool)
+            sees[seen] = True
+            with_kept = sees[kept_point]
+            add_terms(kept_point[with_kept], positions[kept_slot[with_kept]],
+                      np.broadcast_to(position, (int(with_kept.sum()), 3)), sign)
+            for other_position, other_seen, other_sign in edited[k + 1:]:
+                if other_sign == sign:  # pairs among the removed (or the added) views, once
+                    both = np.intersect1d(seen, other_seen, assume_unique=True)
+                    add_terms(both, np.broadcast_to(position, (len(both), 3)),
+                              np.broadcast_to(other_position, (len(both), 3)), sign)
+            if sign > 0:
+                views_after += np.bincount(local[seen], minlength=len(affected))
+        values[views_after < 2] = 0.0  # no pair left: exactly 0, as from scratch
+        return np.maximum(values, 0.0)

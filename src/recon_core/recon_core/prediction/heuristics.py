@@ -51,13 +51,7 @@ def _pair_blocks(visibility: Visibility, max_pairs: int):
 def smith_reconstructability(points: np.ndarray, normals: np.ndarray,
                              view_positions: np.ndarray, visibility: Visibility,
                              config: SmithConfig | None = None) -> np.ndarray:
-    """Sum over all pairs of views that see p of max(w1 w2 w3 cos_theta, 0).
-
-    With u_i the unit direction from p to view i and d_i = |v_i - p|:
-    alpha = angle(u_1, u_2); w1 = sigmoid(k1 (alpha - alpha1));
-    w2 = 1 - min(max(d_1, d_2) / dmax, 1); w3 = 1 - sigmoid(k3 (alpha - alpha3));
-    cos_theta = min(n . u_1, n . u_2).
-    """
+    """Sum over all pairs of views that see p of :func:`smith_pair_terms`."""
     config = config or SmithConfig()
     points = np.asarray(points, dtype=np.float64)
     normals = np.asarray(normals, dtype=np.float64)
@@ -65,20 +59,31 @@ def smith_reconstructability(points: np.ndarray, normals: np.ndarray,
     values = np.zeros(visibility.num_points)
     pair_view = visibility.view_index
     for point, slot_a, slot_b in _pair_blocks(visibility, config.pair_batch):
-        p, n = points[point], normals[point]
-        to_a = view_positions[pair_view[slot_a]] - p
-        to_b = view_positions[pair_view[slot_b]] - p
-        dist_a = np.linalg.norm(to_a, axis=1)
-        dist_b = np.linalg.norm(to_b, axis=1)
-        u_a, u_b = to_a / dist_a[:, None], to_b / dist_b[:, None]
-        alpha = np.arccos(np.clip(np.einsum("pk,pk->p", u_a, u_b), -1.0, 1.0))
-        w1 = 1.0 / (1.0 + np.exp(-config.k1 * (alpha - config.alpha1)))
-        w2 = 1.0 - np.minimum(np.maximum(dist_a, dist_b) / config.dmax, 1.0)
-        w3 = 1.0 - 1.0 / (1.0 + np.exp(-config.k3 * (alpha - config.alpha3)))
-        cos_theta = np.minimum(np.einsum("pk,pk->p", n, u_a), np.einsum("pk,pk->p", n, u_b))
-        values += np.bincount(point, weights=np.maximum(w1 * w2 * w3 * cos_theta, 0.0),
-                              minlength=len(values))
+        terms = smith_pair_terms(points[point], normals[point], view_positions[pair_view[slot_a]],
+                                 view_positions[pair_view[slot_b]], config)
+        values += np.bincount(point, weights=terms, minlength=len(values))
     return values
+
+
+def smith_pair_terms(points: np.ndarray, normals: np.ndarray, positions_a: np.ndarray,
+                     positions_b: np.ndarray, config: SmithConfig) -> np.ndarray:
+    """max(w1 w2 w3 cos_theta, 0) of each pair of views (positions_a[k], positions_b[k]) of
+    points[k]. With u_i the unit direction from p to view i and d_i = |v_i - p|:
+    alpha = angle(u_1, u_2); w1 = sigmoid(k1 (alpha - alpha1));
+    w2 = 1 - min(max(d_1, d_2) / dmax, 1); w3 = 1 - sigmoid(k3 (alpha - alpha3));
+    cos_theta = min(n . u_1, n . u_2). A point's value is the sum over its pairs, so adding or
+    removing one view changes it by that view's pairs alone (planning.evaluation)."""
+    to_a = positions_a - points
+    to_b = positions_b - points
+    dist_a = np.linalg.norm(to_a, axis=1)
+    dist_b = np.linalg.norm(to_b, axis=1)
+    u_a, u_b = to_a / dist_a[:, None], to_b / dist_b[:, None]
+    alpha = np.arccos(np.clip(np.einsum("pk,pk->p", u_a, u_b), -1.0, 1.0))
+    w1 = 1.0 / (1.0 + np.exp(-config.k1 * (alpha - config.alpha1)))
+    w2 = 1.0 - np.minimum(np.maximum(dist_a, dist_b) / config.dmax, 1.0)
+    w3 = 1.0 - 1.0 / (1.0 + np.exp(-config.k3 * (alpha - config.alpha3)))
+    cos_theta = np.minimum(np.einsum("pk,pk->p", normals, u_a), np.einsum("pk,pk->p", normals, u_b))
+    return np.maximum(w1 * w2 * w3 * cos_theta, 0.0)
 
 
 def visible_view_count(visibility: Visibility) -> np.ndarray:

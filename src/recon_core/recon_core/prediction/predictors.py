@@ -23,7 +23,12 @@ from recon_core.errors import PredictionError, PredictionErrorCode
 from recon_core.geometry.camera import CameraModel, ViewSet
 from recon_core.geometry.sampling import SamplePoints
 from recon_core.geometry.visibility import RayCaster, Visibility, VisibilityConfig, compute_visibility
-from recon_core.prediction.heuristics import SmithConfig, smith_reconstructability, visible_view_count
+from recon_core.prediction.heuristics import (
+    SmithConfig,
+    smith_pair_terms,
+    smith_reconstructability,
+    visible_view_count,
+)
 from recon_core.prediction.models import SHIPPED_IMAGE_WEIGHTS, SHIPPED_WEIGHTS
 
 
@@ -137,6 +142,11 @@ class SmithPredictor:
 
     def predict(self, points, normals, views, visibility):
         return smith_reconstructability(points, normals, views.positions, visibility, self.config)
+
+    def pair_terms(self, points, normals, positions_a, positions_b) -> np.ndarray:
+        """Each pair's share of a point's value, which is the sum over its pairs of views:
+        the incremental evaluator updates a point by the edited views' pairs alone."""
+        return smith_pair_terms(points, normals, positions_a, positions_b, self.config)
 
 
 @register_predictor("visible_count", "number of views that see the point")
