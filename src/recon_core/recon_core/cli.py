@@ -404,7 +404,8 @@ def cmd_eval_planner(args: argparse.Namespace) -> int:
         scene=scene_spec(args.scene, size_m=args.size, crop_size=args.crop_size), proxy=args.proxy,
         planners=tuple(args.planners), predictors=tuple(args.predictors), max_images=args.max_images,
         altitude=args.altitude, grid_overlap=args.grid_overlap, planning_time_s=args.time_limit,
-        planning_work_points=args.work_limit, planner_parameters=planner_assignments(args.param))
+        planning_work_points=args.work_limit, planner_parameters=planner_assignments(args.param),
+        weights=str(args.weights or ""))
     config.sim.image_width, config.sim.image_height = args.image_width, args.image_height
     report = evaluate_planners(config, args.out)
     for run in report["runs"]:
@@ -636,6 +637,9 @@ def build_parser() -> argparse.ArgumentParser:
     eval_planner.add_argument("--work-limit", type=int, default=0, metavar="POINTS",
                               help="planning work limit of each optimising planner: points its "
                                    "predictor scores (0 = none; repeatable, unlike --time-limit)")
+    eval_planner.add_argument("--weights", type=Path, default=None,
+                              help="learned's weights (default: the shipped ones), e.g. a retrained "
+                                   "candidate; recorded by hash in the table's settings")
     eval_planner.add_argument("--image-width", type=int, default=640)
     eval_planner.add_argument("--image-height", type=int, default=480)
     eval_planner.add_argument("--param", action="append", default=[], metavar="PLANNER.NAME=VALUE",

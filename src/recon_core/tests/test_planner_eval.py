@@ -88,6 +88,22 @@ def test_bad_requests_are_refused_before_any_work(tmp_path):
     assert not out.exists()
 
 
+def test_the_learned_runs_plan_with_the_weights_named(tmp_path):
+    """--weights reaches the planner's learned predictor: a file that is not weights fails
+    the run with the planner's code and the file's name (the shipped ones would plan)."""
+    with pytest.raises(ValueError, match="is not a file"):
+        planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), weights=str(tmp_path / "none.pt"))
+    broken = tmp_path / "candidate.pt"
+    broken.write_bytes(b"not torch")
+    config = planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), planners=("smith2018",),
+                                            predictors=("learned",), sample_spacing=4.0,
+                                            weights=str(broken))
+    proxy = trimesh.util.concatenate([trimesh.creation.box((40, 40, 1)),
+                                      trimesh.creation.box((8, 8, 12)).apply_translation([0, 0, 6])])
+    run = planner_eval.run_one(tmp_path, config, None, proxy, None, "smith2018", "learned")
+    assert run["error"]["code"] == "PREDICTOR_FAILED" and str(broken) in run["error"]["message"]
+
+
 def test_a_run_the_planner_finds_no_plan_for_is_reported_with_its_code(tmp_path):
     """One image cannot see a point from two views: that run is NO_FEASIBLE_PLAN, reported
     in the table, with no run folder that a rerun would take as done; the other runs go on."""
@@ -199,6 +215,11 @@ def test_a_rerun_with_other_settings_or_weights_is_refused(tmp_path, monkeypatch
     with pytest.raises(ValueError, match="planner_parameters"):
         planner_eval.check_settings(out, dataclasses.replace(
             config, planner_parameters={"zhou2020": {"init_spacing": 4.0}}))
+    candidate = tmp_path / "candidate" / "learned.pt"  # a retrained candidate, not shipped
+    candidate.parent.mkdir()
+    candidate.write_bytes(b"candidate weights")
+    with pytest.raises(ValueError, match="weights"):
+        planner_eval.check_settings(out, dataclasses.replace(with_learned, weights=str(candidate)))
     weights.write_bytes(b"retrained weights")
     with pytest.raises(ValueError, match="weights_sha256"):
         planner_eval.check_settings(out, with_learned)

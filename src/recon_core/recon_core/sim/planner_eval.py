@@ -40,7 +40,7 @@ from recon_core.planning.constraints import FlightConstraints, SafetyChecker, fl
 from recon_core.planning.oblique import ObliqueGridConfig
 from recon_core.planning.parameters import build_config
 from recon_core.planning.tour import tour_length
-from recon_core.prediction.predictors import PREDICTORS
+from recon_core.prediction.predictors import PREDICTORS, PredictorOptions
 from recon_core.sim.dataset import (
     SceneSpec,
     SimConfig,
@@ -97,6 +97,9 @@ class PlannerEvalConfig:
     dataset's)."""
     threshold_m: float | None = None
     """Precision / recall threshold (m); None: 3 GSD at ``altitude`` (README, thresholds)."""
+    weights: str = ""
+    """The `learned` predictor's weights file ("" = the shipped one), e.g. a retrained
+    candidate judged before it ships; its sha256 is recorded like the shipped one's."""
     planner_parameters: dict[str, dict] = field(default_factory=dict)
     """Parameters per planner name, e.g. ``{"smith2018": {"max_sweeps": 0}}``, on top of the
     time limit; validated by the planner like any request's."""
@@ -125,6 +128,8 @@ class PlannerEvalConfig:
             raise ValueError(f"grid overlap must be in [0, 1), not {self.grid_overlap}")
         if not self.planners or not self.predictors:
             raise ValueError("give at least one planner and one predictor")
+        if self.weights and not Path(self.weights).is_file():
+            raise ValueError(f"weights {self.weights} is not a file")
         unknown = [p for p in self.planner_parameters if p not in self.planners]
         if unknown:
             raise PlanningError(PlanningErrorCode.INVALID_REQUEST,
@@ -226,7 +231,8 @@ def _plan(config: PlannerEvalConfig, proxy: trimesh.Trimesh, planner: str, predi
     unset: the open ground nearest the map origin)."""
     request = plan_request(config, planner, predictor)
     samples = sample_surface(proxy, config.sample_spacing, seed=config.sim.seed)
-    return plan_acquisition(PlanningContext(proxy, samples), request), request
+    context = PlanningContext(proxy, samples, options=PredictorOptions(weights=config.weights))
+    return plan_acquisition(context, request), request
 
 
 def failed_run(planner: str, predictor: str, code: str, message: str) -> dict:
@@ -325,7 +331,8 @@ def run_settings(config: PlannerEvalConfig) -> dict:
     settings.pop("predictors")
     settings["planner_parameters"] = {planner: config.planner_parameters.get(planner, {})
                                       for planner in config.planners}
-    loads = {"learned": (SHIPPED_WEIGHTS,), "learned_images": (SHIPPED_WEIGHTS, SHIPPED_IMAGE_WEIGHTS)}
+    spatial = Path(config.weights) if config.weights else SHIPPED_WEIGHTS
+    loads = {"learned": (spatial,), "learned_images": (SHIPPED_WEIGHTS, SHIPPED_IMAGE_WEIGHTS)}
     files = {path for name in config.predictors for path in loads.get(name, ()) if path.is_file()}
     settings["weights_sha256"] = {path.name: hashlib.sha256(path.read_bytes()).hexdigest()
                                   for path in sorted(files)}
