@@ -64,3 +64,4 @@ def test_the_graph_plans_within_the_limits_its_bridge_accepts():
     for name in ("min_altitude", "max_altitude", "min_distance_to_proxy", "geofence", "max_leg_m"):
         assert planner[name] == bridge[name], name
     assert planner["max_mission_items"] == bridge["max_items"]
+    assert planner.get("altitude_above_ground", False) == bridge.get("altitude_above_ground", False)

@@ -20,6 +20,9 @@
     max_altitude: 120.0
     min_distance_to_proxy: 8.0
     speed: 8.0
+    # The band above the terrain under each view instead of above the map origin, as the
+    # bridge's altitude_above_ground (give both the same).
+    altitude_above_ground: false
     # The oblique grid's defaults (metres, 0..1, degrees); a goal's parameters_yaml overrides
     # them by name. flight_altitude is also where the iterative planner's lawn-mower starts.
     flight_altitude: 60.0

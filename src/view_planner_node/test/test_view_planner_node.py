@@ -210,3 +210,14 @@ def test_plans_stay_within_the_missions_the_bridge_accepts():
         result, _, _ = send(action, goal("oblique", parameters_yaml="{flight_altitude: 30.0}"))
         assert result.error_code == PlanAcquisition.Result.NO_FEASIBLE_PLAN, result.message
         assert "over the 15 one mission may hold (the bridge's max_items)" in result.message
+
+
+def test_the_bridges_limits_reach_every_request():
+    """altitude_above_ground and max_leg_m, set as the bridge's, are in every goal's request:
+    the plan is checked as the bridge will check it."""
+    with running_planner("altitude_above_ground:=true", "max_leg_m:=300.0") as (planner, _, _):
+        request = planner.request_from_goal(goal("smith2018"))
+        assert request.constraints.above_ground and request.max_leg_m == 300.0
+    with running_planner() as (planner, _, _):
+        request = planner.request_from_goal(goal("smith2018"))
+        assert not request.constraints.above_ground and request.max_leg_m == 500.0

@@ -91,6 +91,8 @@ PARAMETER_DESCRIPTIONS = {
                          "down to them (optimising planners) or refused (0 = no limit)",
     "max_leg_m": "the bridge's max_leg_m: a plan with a longer straight leg is refused "
                  "(0 = no limit)",
+    "altitude_above_ground": "the altitude band counts above the terrain under each view, not "
+                             "above the map origin (the bridge's parameter of the same name)",
     "default_predictor": "predictor for requests that leave theirs empty",
     "flight_altitude": "default oblique grid altitude (m)",
     "front_overlap": "default forward overlap (0..1)",
@@ -144,7 +146,7 @@ class ViewPlannerNode(Node):
         self.defaults = FlightConstraints(
             min_altitude=p("min_altitude", 20.0).value, max_altitude=p("max_altitude", 120.0).value,
             min_distance_to_proxy=p("min_distance_to_proxy", 8.0).value,
-            speed=p("speed", 8.0).value)
+            speed=p("speed", 8.0).value, above_ground=p("altitude_above_ground", False).value)
         self.grid_defaults = ObliqueGridConfig(
             flight_altitude=p("flight_altitude", 60.0).value,
             front_overlap=p("front_overlap", 0.8).value, side_overlap=p("side_overlap", 0.7).value,
@@ -328,7 +330,8 @@ class ViewPlannerNode(Node):
             max_altitude=_or_default(goal.max_altitude, d.max_altitude),
             min_distance_to_proxy=_or_default(goal.min_distance_to_proxy, d.min_distance_to_proxy),
             max_images=goal.max_images, max_flight_time_s=goal.max_flight_time_s,
-            speed=_or_default(goal.speed, d.speed), geofence=self.geofence)
+            speed=_or_default(goal.speed, d.speed), geofence=self.geofence,
+            above_ground=d.above_ground)
         planner = goal.planner or "oblique"
         try:
             parameters = parse_parameters_text(goal.parameters_yaml)
