@@ -183,6 +183,16 @@ def test_image_weights_round_trip_and_bad_files(tmp_path):
     torch.save(payload, tmp_path / "diverged.pt")
     with pytest.raises(LearnedModelError, match="1 tensors hold NaN or inf .first: head.0.weight"):
         ib.load_image_weights(tmp_path / "diverged.pt")
+    # Served: a file it cannot use, or a server set to predict accuracy, is MODEL_UNAVAILABLE.
+    from recon_core.prediction.predictors import make_predictor
+
+    for options, words in ((PredictorOptions(image_weights=str(truncated)), "truncated"),
+                           (PredictorOptions(image_weights=str(path), target="accuracy"),
+                            "completeness only")):
+        with pytest.raises(PredictionError) as caught:
+            make_predictor("learned_images", options)
+        assert caught.value.code == PredictionErrorCode.MODEL_UNAVAILABLE, caught.value.message
+        assert words in caught.value.message
 
 
 def test_tokens_made_in_chunks_are_the_tokens_made_at_once(tmp_path, preflight, monkeypatch):

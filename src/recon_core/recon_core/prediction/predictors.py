@@ -233,8 +233,9 @@ class LearnedImagesPredictor:
 
         options = options or PredictorOptions()
         if options.target != "completeness":
-            raise PredictionError(PredictionErrorCode.INVALID_REQUEST,
-                                  f"learned_images predicts completeness only, not {options.target!r}")
+            raise PredictionError(PredictionErrorCode.MODEL_UNAVAILABLE,  # a server setting
+                                  f"learned_images predicts completeness only, and this server's "
+                                  f"target is {options.target!r} (recon_predictor: target)")
         try:
             self.device = learned.resolve_device(options.device)
             self.model = image_branch.load_image_weights(
