@@ -89,15 +89,27 @@ def _xyz_arg(text: str) -> tuple[float, float, float]:
     return tuple(parts)
 
 
+PLAN_SUMMARY_KEYS = ("planner", "predictor", "views", "home", "points_scored")
+"""Keys of the summary.json a plan folder holds (other tools write files of that name)."""
+
+
+def _is_plan_folder(folder: Path) -> bool:
+    try:
+        summary = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(summary, dict) and all(key in summary for key in PLAN_SUMMARY_KEYS)
+
+
 def _check_replaceable(out: Path) -> None:
-    """ValueError unless ``out`` is new, empty or an earlier plan (it holds summary.json):
-    the plan replaces the folder whole, and must not delete a folder the user keeps other
-    things in (``--out .`` or ``--out ~`` by a slip)."""
+    """ValueError unless ``out`` is new, empty or an earlier plan (its summary.json is a
+    plan's): the plan replaces the folder whole, and must not delete a folder the user keeps
+    other things in (``--out .``, ``--out ~`` or the demo's out/demo by a slip)."""
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} is a file, not a plan folder")
-    if out.is_dir() and any(out.iterdir()) and not (out / "summary.json").is_file():
-        raise ValueError(f"--out {out} holds files that are not a plan (no summary.json); "
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise ValueError(f"--out {out} is a file or a link, not a plan folder")
+    if out.is_dir() and any(out.iterdir()) and not _is_plan_folder(out):
+        raise ValueError(f"--out {out} holds files that are not a plan (no plan's summary.json); "
                          "a plan replaces its folder whole: give a new or an earlier plan's folder")
     if out.is_dir() and Path.cwd().resolve().is_relative_to(out.resolve()):
         raise ValueError(f"--out {out} is the current directory or above it")

@@ -83,9 +83,10 @@ def test_plan_bad_parameters_fail_cleanly_and_write_nothing(tmp_path):
     assert done.returncode == 2 and "error NO_FEASIBLE_PLAN" in done.stderr and "flight time" in done.stderr
     assert not out.exists() and sorted(tmp_path.iterdir()) == [tmp_path / "empty.ply",
                                                                tmp_path / "proxy.ply"]
-    kept = tmp_path / "notes"  # a folder that is not a plan is never replaced
-    kept.mkdir()
+    kept = tmp_path / "notes"  # a folder that is not a plan is never replaced, even with a
+    kept.mkdir()                # summary.json of another tool's (the demo writes one)
     (kept / "mine.txt").write_text("keep")
+    (kept / "summary.json").write_text('{"scene": "demo"}')
     for folder in (kept, tmp_path / "proxy.ply"):
         done = run_cli("plan", "--proxy", tmp_path / "proxy.ply", "--planner", "oblique",
                        "--spacing", 6, "--out", folder)

@@ -41,7 +41,8 @@
     # with NO_FEASIBLE_PLAN, since the bridge would refuse it; 0 = no limit.
     max_mission_items: 2000
     # The mission bridge's max_leg_m: a plan with a longer straight leg (the take-off or
-    # return legs included) is refused with NO_FEASIBLE_PLAN; 0 = no limit.
+    # return legs included) is refused with NO_FEASIBLE_PLAN; 0 = no limit. Read at start:
+    # a live change of the bridge's needs a restart here.
     max_leg_m: 500.0
     # The learned predictors run in-process, with the same options as recon_predictor's (give
     # both the same weights): weights file ("" = the shipped model), torch device (cpu, cuda,

@@ -218,6 +218,8 @@ def test_the_bridges_limits_reach_every_request():
     with running_planner("altitude_above_ground:=true", "max_leg_m:=300.0") as (planner, _, _):
         request = planner.request_from_goal(goal("smith2018"))
         assert request.constraints.above_ground and request.max_leg_m == 300.0
+        assert request.grid.follow_terrain  # the grid flies its altitude above the ground too
     with running_planner() as (planner, _, _):
         request = planner.request_from_goal(goal("smith2018"))
         assert not request.constraints.above_ground and request.max_leg_m == 500.0
+        assert not request.grid.follow_terrain

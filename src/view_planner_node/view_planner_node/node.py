@@ -150,7 +150,8 @@ class ViewPlannerNode(Node):
         self.grid_defaults = ObliqueGridConfig(
             flight_altitude=p("flight_altitude", 60.0).value,
             front_overlap=p("front_overlap", 0.8).value, side_overlap=p("side_overlap", 0.7).value,
-            oblique_pitch_deg=p("oblique_pitch_deg", 45.0).value)
+            oblique_pitch_deg=p("oblique_pitch_deg", 45.0).value,
+            follow_terrain=self.defaults.above_ground)  # its altitude above the ground, as the band
         self.tour = TourConfig(time_limit_s=p("tour_time_limit_s", 0.8).value)
         self.geofence = polygon_from_flat(p("geofence", [0.0]).value)
         self.proxy_wait_s = p("proxy_wait_s", 60.0).value

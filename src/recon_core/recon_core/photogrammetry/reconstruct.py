@@ -763,8 +763,9 @@ def _map_poses(database: Path, folder: Path, workdir: Path, index_of_id: dict[in
     for attempt in range(max(1, config.mapper_attempts)):
         options = _triangulation_options(config)
         options.multiple_models = True
-        options.random_seed = config.seed + attempt
-        pycolmap.set_random_seed(config.seed + attempt)
+        if attempt:  # the first run is seeded as before the retries existed
+            options.random_seed = config.seed + attempt
+            pycolmap.set_random_seed(config.seed + attempt)
         shutil.rmtree(workdir / "mapper", ignore_errors=True)
         models = pycolmap.incremental_mapping(database, folder, workdir / "mapper", options)
         largest = max(models.values(), key=lambda m: m.num_reg_images(), default=None)

@@ -316,8 +316,9 @@ class IncrementalEvaluator:
         point, slot = point[near], slot[near]
         kept = ~np.isin(slot, removed) if removed else np.ones(len(point), dtype=bool)
         kept_point, kept_slot = point[kept], slot[kept]
-        positions = np.array(self._positions).reshape(-1, 3)
-        edited = [(positions[r], self._seen[r][mask[self._seen[r]]], -1.0) for r in removed]
+        used, inverse = np.unique(kept_slot, return_inverse=True)
+        kept_positions = np.array([self._positions[s] for s in used]).reshape(-1, 3)[inverse.ravel()]
+        edited = [(self._positions[r], self._seen[r][mask[self._seen[r]]], -1.0) for r in removed]
         edited += [(np.asarray(pose.position, dtype=float),
                     np.asarray(seen, dtype=np.int64)[mask[np.asarray(seen, dtype=np.int64)]], 1.0)
                    for pose, seen in zip(added, added_seen)]
@@ -334,7 +335,7 @@ class IncrementalEvaluator:
             sees = np.zeros(len(self.points), dtype=bool)
             sees[seen] = True
             with_kept = sees[kept_point]
-            add_terms(kept_point[with_kept], positions[kept_slot[with_kept]],
+            add_terms(kept_point[with_kept], kept_positions[with_kept],
                       np.broadcast_to(position, (int(with_kept.sum()), 3)), sign)
             for other_position, other_seen, other_sign in edited[k + 1:]:
                 if other_sign == sign:  # pairs among the removed (or the added) views, once
