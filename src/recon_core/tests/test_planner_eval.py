@@ -29,12 +29,17 @@ def test_views_and_legs_the_true_scene_blocks_are_counted():
     unsafe_views, unsafe_legs = planner_eval._unsafe(checker, views, np.array([-30.0, -30, 0]),
                                                      constraints)
     assert unsafe_views.tolist() == [False, True, False, False]
-    # Legs: the climb from 5.5 m above home on the ground, home -> 0 in the open; 0 -> 1 ends
-    # 2 m from the wall; 1 -> 2 crosses the box; 2 -> 3 in the open; 3 -> home runs diagonally
-    # through the box. The take-off from the ground itself is not a leg into it.
-    assert unsafe_legs == 3
+    # Legs flown, view 1 left out: the climb from 5.5 m above home on the ground and home -> 0
+    # in the open; 0 -> 2, the leg that replaces 0 -> 1 -> 2, crosses the box; 2 -> 3 in the
+    # open; 3 -> home runs diagonally through the box. The take-off from the ground itself is
+    # not a leg into it.
+    assert unsafe_legs == 2
     # A home inside the building: the climb out of it is unsafe too.
-    assert planner_eval._unsafe(checker, views, np.array([0.0, 0, 0]), constraints)[1] == 5
+    assert planner_eval._unsafe(checker, views, np.array([0.0, 0, 0]), constraints)[1] == 4
+    # Views 0 and 2 alone, with view 1 safe in the open north of the box: no leg crosses it.
+    detour = ViewSet(np.array([[-30.0, 0, 15], [0.0, 20, 15], [30.0, 0, 15]]),
+                     views.rotations[:3], views.camera)
+    assert planner_eval._unsafe(checker, detour, np.array([-30.0, 30, 0]), constraints)[1] == 0
 
 
 def test_the_flown_tour_leaves_out_the_unsafe_views():

@@ -165,11 +165,15 @@ def scene_spec(scene: str, size_m: float = 100.0, crop_size: float | None = None
 
 def _unsafe(checker: SafetyChecker, views: ViewSet, home: np.ndarray,
             constraints: FlightConstraints) -> tuple[np.ndarray, int]:
-    """Which views the true scene makes unsafe, and how many legs of the path the bridge
-    would fly (`planning.constraints.flight_path`: the climb from the clearance above home, the
-    tour, the return), so that the take-off from the ground is not counted as a leg into it."""
-    path = flight_path(views.positions, home, constraints.min_distance_to_proxy)
+    """Which views the true scene makes unsafe, and how many legs of the path flown without
+    them it makes unsafe (the bridge's `planning.constraints.flight_path` through the views
+    left: the climb from the clearance above home, the tour, the return, so that the take-off
+    from the ground is not counted as a leg into it). Leaving a view out joins its neighbours
+    by a new leg, which is the one flown and so the one counted."""
     view_ok = checker.viewpoints_ok(views.positions, constraints, margin=0.0)
+    if not view_ok.any():
+        return ~view_ok, 0
+    path = flight_path(views.positions[view_ok], home, constraints.min_distance_to_proxy)
     legs_ok = checker.legs_ok(path[:-1], path[1:], constraints, margin=0.0)
     return ~view_ok, int((~legs_ok).sum())
 
