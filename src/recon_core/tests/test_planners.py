@@ -740,3 +740,26 @@ def test_a_planner_within_the_budget_leaves_room_for_its_climbs(downtown):
     assert result.climb_views == 4 and len(result.views) == 8
     assert validate_mission(result.views, MissionLimits(request.constraints),
                             SafetyChecker(downtown.mesh), home=request.home) == []
+
+
+def test_zhou2020s_pushes_out_of_obstacles_can_be_canceled(small):
+    """Each push out along the normals tests every pending view: a cancel is heard between
+    pushes, not only after the dense start is built."""
+    from recon_core.planning.zhou_planner import Zhou2020Config, normal_views
+
+    config = Zhou2020Config(view_distance=1.0, push_step_m=1.0, max_push_m=40.0)
+    constraints = FlightConstraints(min_altitude=5.0, max_altitude=80.0, min_distance_to_proxy=8.0)
+    calls = []
+    poses = normal_views(small, np.arange(len(small.samples)), config, constraints,
+                         lambda: calls.append(1))
+    assert len(poses) > 0 and len(calls) > 3  # views 1 m out are too close: pushed 8 m or more
+
+    def cancel_at_the_third():
+        calls.append(1)
+        if len(calls) == 3:
+            raise PlanningError(PlanningErrorCode.CANCELED, "canceled")
+
+    calls.clear()
+    with pytest.raises(PlanningError):
+        normal_views(small, np.arange(len(small.samples)), config, constraints, cancel_at_the_third)
+    assert len(calls) == 3

@@ -80,15 +80,17 @@ def flyable_aims(context: PlanningContext, targets: np.ndarray, positions: np.nd
 
 
 def normal_views(context: PlanningContext, point_index: np.ndarray, config: Zhou2020Config,
-                 constraints: FlightConstraints) -> list[Pose]:
+                 constraints: FlightConstraints, check_canceled=lambda: None) -> list[Pose]:
     """A view per point along its normal at the view distance, aimed at it, pushed out of
-    obstacles and up into the altitude band; points with no such view get none."""
+    obstacles and up into the altitude band; points with no such view get none.
+    ``check_canceled`` is called before each push (each tests every pending view)."""
     points = context.samples.positions[point_index]
     normals = context.samples.normals[point_index]
     pending = np.arange(len(points))
     chosen = np.full((len(points), 3), np.nan)
     distance = config.view_distance
     while len(pending) and distance <= config.view_distance + config.max_push_m + 1e-9:
+        check_canceled()
         positions = points[pending] + distance * normals[pending]
         positions[:, 2] = np.maximum(positions[:, 2], constraints.min_altitude)
         ok = flyable_aims(context, points[pending], positions, constraints, normals[pending])
@@ -107,7 +109,7 @@ def plan_zhou2020(context: PlanningContext, request: PlanRequest, config: Zhou20
     constraints = request.constraints
     evaluator = context.evaluator(request.predictor, request.camera, progress.check_canceled)
     poses = normal_views(context, thin_points(context.samples.positions, config.init_spacing),
-                         config, constraints)
+                         config, constraints, progress.check_canceled)
     progress.check_canceled()
     evaluator.add(poses)
     progress.report_values(1, evaluator)
