@@ -72,9 +72,12 @@ def cmd_predict(args: argparse.Namespace) -> int:
         "origin": list(scene.origin),
         "max_range": args.max_range,
         "compute_time_s": result.compute_time_s,
+        "note": result.note,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out), encoding="utf-8")
+    if result.note:
+        print(f"recon predict: note: {result.note}", file=sys.stderr)
     seen = result.visible_views > 0
     print(f"{args.predictor}: {len(points)} points, {len(views)} views, "
           f"{seen.mean():.1%} seen, mean {result.values.mean():.3f}, "

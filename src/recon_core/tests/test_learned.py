@@ -295,3 +295,16 @@ def test_the_evaluation_means_are_not_swamped_by_a_baseline_near_zero():
     assert means["learned_images_rows"] == 1
     assert means["learned_images_increase"]["learned"]["absolute"] == pytest.approx(0.1)
     assert means["learned_images_increase"]["visible_count"]["relative"] == pytest.approx(3.0)
+
+
+def test_a_range_beyond_the_trained_one_is_said_with_the_answer(served, tmp_path):
+    """Distances are features: a request whose max_range lets in views farther than the
+    dataset's range gets its values with a note saying so (the network never saw them)."""
+    _, mesh, samples, views = served
+    path = tmp_path / "ranged.pt"
+    learned.save_weights(path, small_net(1), SCALES, {"max_range_m": 40.0})
+    engine = PredictionEngine(mesh, samples, options=PredictorOptions(weights=str(path)))
+    within = engine.predict("learned", None, None, views, max_range=40.0)
+    beyond = engine.predict("learned", None, None, views, max_range=80.0)
+    assert within.note == "" and "beyond the 40 m the network was trained at" in beyond.note
+    assert engine.predict("smith", None, None, views, max_range=80.0).note == ""

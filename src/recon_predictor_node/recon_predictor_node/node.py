@@ -192,7 +192,8 @@ class ReconPredictorNode(Node):
             response.message = f"internal error: {error}"
             return response
         response.error_code = PredictReconstructability.Response.OK
-        response.message = f"{len(result.values)} points, {len(views)} views, {result.predictor}"
+        response.message = f"{len(result.values)} points, {len(views)} views, {result.predictor}" \
+            + (f"; note: {result.note}" if result.note else "")
         response.points = float32_field(result.points)
         response.reconstructability = float32_field(result.values)
         response.visible_views = uint32_field(result.visible_views)

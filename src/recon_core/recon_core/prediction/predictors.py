@@ -182,6 +182,8 @@ class LearnedPredictor:
         self.output = learned.TARGETS.index(options.target)
         self.scale = model.scales[options.target]
         self.training = model.training
+        self.trained_max_range = model.training.get("max_range_m")
+        """Visibility range (m) of the dataset it was trained on (None: not recorded)."""
         self._predict_points = learned.predict_points
 
     def predict(self, points, normals, views, visibility):
@@ -245,6 +247,7 @@ class LearnedImagesPredictor:
                                   f"learned_images: {error}") from None
         self._threads = _TorchThreads(torch, options.threads)
         self.batch_size = max(1, options.batch_size)
+        self.trained_max_range = self.model.spatial.training.get("max_range_m")
         self._image_branch = image_branch
         self._bound, self._mapped, self._maps, self._tokens = (None, None), [], None, None
         self._lock = threading.Lock()  # one caller at a time: the maps and token cache are shared
@@ -334,6 +337,8 @@ class PredictionResult:
     compute_time_s: float
     predictor: str = ""
     """The predictor that answered (use_images turns `learned` into `learned_images`)."""
+    note: str = ""
+    """A caveat about the answer, said with it (e.g. views farther than the network saw)."""
 
 
 def _as_array(name: str, flat, width: int) -> np.ndarray:
@@ -470,5 +475,10 @@ class PredictionEngine:
         values = bind_preflight(model, self.preflight, self.caster).predict(
             points, normals, views, visibility)
         values = np.asarray(values, dtype=np.float64)
+        trained = getattr(model, "trained_max_range", None)
+        note = ""
+        if trained and config.max_range > trained:
+            note = (f"max_range {config.max_range:g} m is beyond the {trained:g} m the network was "
+                    "trained at: views farther than that are outside what it learned")
         return PredictionResult(points, normals, values, visibility.counts(),
-                                time.perf_counter() - start, predictor)
+                                time.perf_counter() - start, predictor, note)
