@@ -426,7 +426,8 @@ def train(config: TrainConfig, resume: bool = True, command: str = "") -> dict:
         "validation": splits.note,
         "validation_scenes": sorted({e["scene"] for e in splits.validation}),
         "test_scenes": sorted({e["scene"] for e in splits.test}),
-        "max_range_m": float(manifest["config"]["max_range"]),  # the labels' visibility range
+        # The labels' visibility range (a dataset the simulation lab made records it).
+        "max_range_m": manifest.get("config", {}).get("max_range"),
         "phases": state.get("phase_results", {}),
         "epochs": epochs, "seconds": elapsed, "epochs_per_hour": epochs / max(elapsed, 1e-9) * 3600,
         "precision": "bf16" if bf16 else "fp32", "device": device,
