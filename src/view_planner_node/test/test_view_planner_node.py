@@ -151,10 +151,16 @@ def test_bad_goals_get_error_codes(graph, fields, code, words):
     assert result.error_code == code and words in result.message
 
 
-def test_cancel_within_a_second(graph):
-    result, _, waited = send(graph, goal("smith2018", parameters_yaml="evaluations_per_view: 200"),
-                             cancel_after_s=1.0)
-    assert result.error_code == PlanAcquisition.Result.CANCELED
+@pytest.mark.parametrize("planner, parameters", [
+    ("smith2018", "evaluations_per_view: 200"),
+    # One view per point (~300), and a threshold that lets it remove nearly all: about 3 s.
+    ("zhou2020", "{init_spacing: 0.0, view_distance: 12.0, target: 0.000001}"),
+    ("iterative", "{max_iterations: 200, points_per_iteration: 100, adjust_evaluations: 40}"),
+])
+def test_cancel_within_a_second(graph, planner, parameters):
+    """Runs of seconds or more, canceled after 0.7 s: each planner hears it within 1 s."""
+    result, _, waited = send(graph, goal(planner, parameters_yaml=parameters), cancel_after_s=0.7)
+    assert result.error_code == PlanAcquisition.Result.CANCELED, result.message
     assert waited < 1.0
 
 
