@@ -276,11 +276,12 @@ def test_smith_fills_its_image_budget_with_a_denser_initial_grid(small):
     assert len(filled.views) >= 0.8 * 40 > len(fixed.views)  # a step denser would exceed 40
 
 
-def test_flight_time_budget_is_planned_within(small):
-    unlimited, _ = plan(small, "iterative", FlightConstraints(min_altitude=5.0, max_altitude=80.0))
+@pytest.mark.parametrize("planner", ["smith2018", "zhou2020", "iterative"])
+def test_flight_time_budget_is_planned_within(small, planner):
+    unlimited, _ = plan(small, planner, FlightConstraints(min_altitude=5.0, max_altitude=80.0))
     limit = 0.6 * unlimited.flight_time_s
-    limited, _ = plan(small, "iterative", FlightConstraints(min_altitude=5.0, max_altitude=80.0,
-                                                            max_flight_time_s=limit))
+    limited, _ = plan(small, planner, FlightConstraints(min_altitude=5.0, max_altitude=80.0,
+                                                        max_flight_time_s=limit))
     assert limited.flight_time_s <= limit
     assert len(limited.views) < len(unlimited.views)
     length = np.linalg.norm(np.diff(limited.path, axis=0), axis=1).sum()
