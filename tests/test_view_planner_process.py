@@ -174,24 +174,19 @@ def test_bad_planner_parameters_stop_the_node_at_start_with_the_reason(isolated_
 
 
 @pytest.mark.parametrize("module", ["view_planner_node.node", "recon_predictor_node.node"])
-def test_a_bad_predictor_option_stops_the_node_at_start_with_the_reason(isolated_ros, tmp_path, module):
-    """Both predicting nodes check the learned predictor's options when they start, instead
-    of answering every request with an error about a server setting."""
-    node = NodeProcess(module, tmp_path / "node.log", {"target": "beauty"})
+@pytest.mark.parametrize("parameters, words", [
+    ({"target": "beauty"}, "target must be one of ('completeness', 'accuracy'), got 'beauty'"),
+    ({"default_predictor": "oracle"}, "default_predictor 'oracle' is not"),
+])
+def test_a_bad_predictor_setting_stops_the_node_at_start_with_the_reason(isolated_ros, tmp_path, module,
+                                                                          parameters, words):
+    """Both predicting nodes check the learned predictor's options and their default
+    predictor when they start, instead of answering every request with an error about a
+    server setting."""
+    node = NodeProcess(module, tmp_path / "node.log", parameters)
     try:
         node.process.wait(60)
     finally:
         node.stop()
     assert node.process.returncode != 0
-    assert "target must be one of ('completeness', 'accuracy'), got 'beauty'" in node.output()
-
-
-@pytest.mark.parametrize("module", ["view_planner_node.node", "recon_predictor_node.node"])
-def test_an_unregistered_default_predictor_stops_the_node_at_start(isolated_ros, tmp_path, module):
-    node = NodeProcess(module, tmp_path / "node.log", {"default_predictor": "oracle"})
-    try:
-        node.process.wait(60)
-    finally:
-        node.stop()
-    assert node.process.returncode != 0
-    assert "'oracle'" in node.output() and "registered" in node.output(), node.output()
+    assert words in node.output(), node.output()
