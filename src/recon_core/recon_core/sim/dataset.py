@@ -610,10 +610,11 @@ def _call(fn: Callable, args: tuple):
     return fn(*args)
 
 
-WORKER_SECONDS_PER_IMAGE = 2.2
-"""Measured on the 2-core build machine over the whole earlier default dataset (8,755 images
-at 640 x 480, README): render, reconstruct, evaluate and label, per image and worker. That
-was format 2; format 4 matches up to twice the image pairs, and is not measured yet."""
+WORKER_SECONDS_PER_IMAGE = 4.3
+"""Render, reconstruct, evaluate and label, per 640 x 480 image and worker: 4.26, measured on
+the 2-core AMD EPYC build machine over the first 19 flights (1,704 images, the 9 pre-flights
+among them) of the format-5 default dataset on 2026-12-22, while a CI run shared the machine.
+Format 1 had measured 2.2 (fewer image pairs, no incremental mapper)."""
 
 
 def describe(config: SimConfig, workers: int = 1) -> str:
