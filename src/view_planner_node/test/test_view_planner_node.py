@@ -23,7 +23,7 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
-DOMAINS = random.sample(range(100, 200), 4)
+DOMAINS = random.sample(range(100, 200), 8)
 """Distinct DDS domains for the planners this module runs (the module's one lives on while a
 test starts another)."""
 
