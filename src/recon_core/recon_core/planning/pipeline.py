@@ -586,7 +586,7 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
     _validate_home(request, context)
     constraints = request.constraints
     images_left = constraints.max_images - flown_count(request) if constraints.max_images else 0
-    if constraints.max_images == 1 and not request.flown:  # with photos taken, one can pair
+    if constraints.max_images == 1:  # with a photo taken, validate_request refused it already
         raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
                             "max_images 1 leaves one image, and a point is reconstructed only "
                             "from two views or more")
