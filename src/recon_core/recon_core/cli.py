@@ -641,7 +641,9 @@ def build_parser() -> argparse.ArgumentParser:
     eval_planner.add_argument("--proxy", choices=["box", "coarse", "inter", "fine"], default="box")
     eval_planner.add_argument("--planners", nargs="+",
                               default=["oblique", "smith2018", "zhou2020", "iterative"])
-    eval_planner.add_argument("--predictors", nargs="+", default=["smith"])
+    eval_planner.add_argument("--predictors", nargs="+", default=["smith"],
+                              help="each planner runs with each (learned_images reads the scene's "
+                                   "pre-flight, flown in the lab first)")
     eval_planner.add_argument("--max-images", type=int, default=0,
                               help="image budget of the planners that take one (0 = their own)")
     eval_planner.add_argument("--altitude", type=float, default=60.0, help="grid altitude (m)")

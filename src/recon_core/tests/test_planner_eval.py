@@ -168,6 +168,29 @@ def test_two_planners_flown_scored_and_resumed(tmp_path):
     assert resumed["planned_flight_time_s"] == flown_time + 100.0
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_learned_images_plans_with_the_scenes_preflight(tmp_path):
+    """`learned_images` needs pre-flight images: the evaluation flies the scene's pre-flight
+    in the lab (once, on the Box proxy too) and the planner reads its images and logged poses.
+    Without them the same plan is refused."""
+    config = planner_eval.PlannerEvalConfig(
+        planner_eval.scene_spec("residential_0", size_m=60.0), proxy="box",
+        planners=("smith2018",), predictors=("learned_images",), max_images=16, altitude=40.0,
+        planning_work_points=20_000)
+    config.sim = dataclasses.replace(config.sim, image_width=320, image_height=240)
+    report = planner_eval.evaluate_planners(config, tmp_path)
+    run = report["runs"][0]
+    assert "error" not in run, run
+    assert 0 < run["images"] <= 16 and np.isfinite(run["predicted_mean"])
+    preflight = tmp_path / "flights" / "residential_0" / config.sim.preflight.name
+    logged = json.loads((preflight / "recorded.json").read_text())
+    assert len(list((preflight / "images").glob("*.png"))) == len(logged["views"]) > 4
+    proxy = trimesh.load(tmp_path / "scenes" / "residential_0" / "proxy_box.ply", force="mesh")
+    with pytest.raises(PlanningError, match="needs pre-flight images"):
+        planner_eval._plan(config, proxy, "smith2018", "learned_images")
+
+
 def test_percentiles_are_nearest_rank_and_none_beyond_the_search():
     values = np.concatenate([np.arange(1.0, 86.0), np.full(15, np.inf)])  # 85 found, 15 not
     assert planner_eval._percentiles(values) == {"70": 70.0, "80": 80.0, "90": None, "95": None}

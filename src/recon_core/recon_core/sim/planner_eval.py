@@ -7,7 +7,8 @@ not flown (the views at an unsafe leg's ends are: the lab does not re-route). Th
 rendered at the true poses, reconstructed from the recorded (noisy) poses with the real chain,
 aligned to the truth and evaluated against it (README, ground truth), as the dataset's flights
 are. The numbers are the paper's Tables 3-8: images, flight time, accuracy and completeness at
-70/80/90/95 %, precision, recall and F-score at the dataset threshold.
+70/80/90/95 %, precision, recall and F-score at the dataset threshold. `learned_images`
+plans with the images of the scene's pre-flight, flown in the lab like the dataset's.
 
 Every run lives in ``out/runs/<planner>__<predictor>/`` and is skipped when its result.json
 exists, so an interrupted evaluation resumes; eval.json and report.md are written last. A run
@@ -46,6 +47,7 @@ from recon_core.sim.dataset import (
     SimConfig,
     build_scene,
     flight_gsd,
+    fly_and_reconstruct,
     load_sim_scene,
     reconstruct_flight,
     recorded_poses,
@@ -230,13 +232,27 @@ def plan_request(config: PlannerEvalConfig, planner: str, predictor: str) -> Pla
                                               side_overlap=config.grid_overlap))
 
 
-def _plan(config: PlannerEvalConfig, proxy: trimesh.Trimesh, planner: str, predictor: str):
+def _plan(config: PlannerEvalConfig, proxy: trimesh.Trimesh, planner: str, predictor: str,
+          preflight=None):
     """The plan, from the take-off site the planner picks on the proxy (``PlanRequest.home``
-    unset: the open ground nearest the map origin)."""
+    unset: the open ground nearest the map origin); ``preflight`` (PreflightImages) is what
+    `learned_images` reads."""
     request = plan_request(config, planner, predictor)
     samples = sample_surface(proxy, config.sample_spacing, seed=config.sim.seed)
-    context = PlanningContext(proxy, samples, options=PredictorOptions(weights=config.weights))
+    context = PlanningContext(proxy, samples, preflight=preflight,
+                              options=PredictorOptions(weights=config.weights))
     return plan_acquisition(context, request), request
+
+
+def scene_preflight(out: Path, scene, sim: SimConfig):
+    """The scene's pre-flight as `learned_images` reads it: the rapid sparse oblique flight
+    the Inter proxy is made from (``sim.preflight``), flown once in ``out``/flights (for an
+    Inter proxy build_scene has flown it already), its images with the flight log's poses."""
+    from recon_core.prediction.image_branch import load_preflight_dir
+
+    directory = out / "flights" / scene.name / sim.preflight.name
+    fly_and_reconstruct(directory, scene, sim.preflight, sim)
+    return load_preflight_dir(directory)
 
 
 def failed_run(planner: str, predictor: str, code: str, message: str) -> dict:
@@ -246,9 +262,10 @@ def failed_run(planner: str, predictor: str, code: str, message: str) -> dict:
 
 
 def run_one(out: Path, config: PlannerEvalConfig, scene, proxy: trimesh.Trimesh,
-            truth_samples: np.ndarray, planner: str, predictor: str) -> dict:
+            truth_samples: np.ndarray, planner: str, predictor: str, preflight=None) -> dict:
     """Plan, check against the truth, fly, reconstruct, align and score one planner x predictor
-    (failed_run when the planner finds no plan, or every view of its plan is unsafe)."""
+    (failed_run when the planner finds no plan, or every view of its plan is unsafe);
+    ``preflight``: the scene's pre-flight images (scene_preflight), for `learned_images`."""
     name = f"{planner}__{predictor}"
     directory = out / "runs" / name
     result_path = directory / "result.json"
@@ -257,7 +274,7 @@ def run_one(out: Path, config: PlannerEvalConfig, scene, proxy: trimesh.Trimesh,
                                 predictor)
     if not (directory / "views.json").exists():
         try:
-            plan, request = _plan(config, proxy, planner, predictor)
+            plan, request = _plan(config, proxy, planner, predictor, preflight)
         except PlanningError as error:
             log.warning("%s: %s: %s", name, error.code.name, error.message)
             return failed_run(planner, predictor, error.code.name, error.message)
@@ -384,11 +401,13 @@ def evaluate_planners(config: PlannerEvalConfig, out: Path) -> dict:
     proxy = trimesh.load(out / "scenes" / config.scene.name / f"proxy_{config.proxy}.ply", force="mesh")
     with np.load(out / "scenes" / config.scene.name / "truth_samples.npz") as data:
         truth_samples = data["positions"]
+    preflight = scene_preflight(out, scene, sim) if "learned_images" in config.predictors else None
     runs = []
     for planner in config.planners:
         # The oblique grid does not look at a predictor: one run is enough.
         for predictor in (config.predictors[:1] if planner == "oblique" else config.predictors):
-            runs.append(run_one(out, config, scene, proxy, truth_samples, planner, predictor))
+            runs.append(run_one(out, config, scene, proxy, truth_samples, planner, predictor,
+                                preflight))
     report = {"scene": config.scene.name, "proxy": config.proxy, "threshold_m": config.threshold,
               "runs": runs}
     scored = [run for run in runs if "error" not in run]
