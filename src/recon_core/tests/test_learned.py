@@ -49,6 +49,29 @@ def test_padding_and_view_order_do_not_change_the_output():
     assert not torch.allclose(out[0], out[1])  # the views do matter
 
 
+def test_an_encoder_asked_for_its_first_slots_alone_gives_their_full_outputs():
+    """The token encoder computes its token's output alone: the same as the first slots of
+    the whole layer's output, padding included, and the gradients that reach the weights
+    through them are the same too."""
+    torch.manual_seed(1)
+    layer = learned.EncoderLayer(32, 2, 64, dropout=0.0)
+    x = torch.randn(4, 7, 32)
+    valid = torch.ones(4, 7, dtype=torch.bool)
+    valid[1, 3:] = valid[3, 1:] = False
+    bias = learned._key_bias(valid, torch.float32)
+    for queries in (1, 2):
+        full, partial = layer(x, bias), layer(x, bias, queries=queries)
+        assert partial.shape == (4, queries, 32)
+        torch.testing.assert_close(partial, full[:, :queries], atol=1e-5, rtol=1e-5)
+    grads = []
+    for out in (layer(x, bias)[:, 0], layer(x, bias, queries=1)[:, 0]):
+        layer.zero_grad()
+        out.square().sum().backward()
+        grads.append([p.grad.clone() for p in layer.parameters()])
+    for full, partial in zip(*grads):
+        torch.testing.assert_close(partial, full, atol=1e-5, rtol=1e-4)
+
+
 def test_more_slots_than_the_cap_is_an_error_and_view_slots_subsample():
     with pytest.raises(ValueError, match="cap of 8"):
         small_net()(torch.zeros(1, 9, NUM_FEATURES), torch.ones(1, 9, dtype=torch.bool))

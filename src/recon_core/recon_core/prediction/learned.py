@@ -113,15 +113,27 @@ class EncoderLayer(nn.Module):
         self.ff_in, self.ff_out = nn.Linear(width, feedforward), nn.Linear(feedforward, width)
         self.norm_attention, self.norm_ff = nn.LayerNorm(width), nn.LayerNorm(width)
 
-    def forward(self, x: torch.Tensor, key_bias: torch.Tensor) -> torch.Tensor:
-        """x (B, K, W); key_bias (B, 1, 1, K): 0 for real slots, -inf for padding."""
+    def forward(self, x: torch.Tensor, key_bias: torch.Tensor, queries: int | None = None) -> torch.Tensor:
+        """x (B, K, W); key_bias (B, 1, 1, K): 0 for real slots, -inf for padding. With
+        ``queries`` only the first that many slots' outputs are computed, (B, queries, W): the
+        same values, since a slot's output depends on the others only through their keys and
+        values. The token encoder needs its token's alone, which saves it three quarters of
+        its work."""
         batch, slots, width = x.shape
-        q, k, v = self.qkv(x).view(batch, slots, 3, self.heads, width // self.heads) \
-            .permute(2, 0, 3, 1, 4)
-        drop = self.dropout if self.training else 0.0
+        head_width, drop = width // self.heads, (self.dropout if self.training else 0.0)
+        if queries is None:
+            q, k, v = self.qkv(x).view(batch, slots, 3, self.heads, head_width).permute(2, 0, 3, 1, 4)
+        else:
+            q_weight, kv_weight = self.qkv.weight.split([width, 2 * width])
+            q_bias, kv_bias = self.qkv.bias.split([width, 2 * width])
+            q = F.linear(x[:, :queries], q_weight, q_bias).view(batch, queries, self.heads, head_width) \
+                .transpose(1, 2)
+            k, v = F.linear(x, kv_weight, kv_bias).view(batch, slots, 2, self.heads, head_width) \
+                .permute(2, 0, 3, 1, 4)
+            x = x[:, :queries]
         attended = F.scaled_dot_product_attention(q, k, v, attn_mask=key_bias.to(q.dtype),
                                                   dropout_p=drop)
-        attended = attended.transpose(1, 2).reshape(batch, slots, width)
+        attended = attended.transpose(1, 2).reshape(batch, x.shape[1], width)
         x = self.norm_attention(x + F.dropout(self.proj(attended), drop, self.training))
         hidden = F.dropout(F.relu(self.ff_in(x)), drop, self.training)
         return self.norm_ff(x + F.dropout(self.ff_out(hidden), drop, self.training))
@@ -166,7 +178,7 @@ class SpatialNet(nn.Module):
             count = torch.log1p(valid.sum(dim=1, keepdim=True).to(dtype)) / np.log1p(self.config.max_views)
             token = token + self.count_embedding(count)[:, None, :]
         keys = torch.cat([torch.ones_like(valid[:, :1]), valid], dim=1)
-        return self.token_encoder(torch.cat([token, x], dim=1), _key_bias(keys, dtype))[:, 0]
+        return self.token_encoder(torch.cat([token, x], dim=1), _key_bias(keys, dtype), queries=1)[:, 0]
 
     def forward(self, features: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         return self.head(self.embed(features, valid)).float()
@@ -402,8 +414,8 @@ def cast_for_precision(net: SpatialNet, precision: str) -> SpatialNet:
 def spatial_flops_per_point(config: NetworkConfig, views: int) -> float:
     """Multiply-adds x 2 of one point with ``views`` views (for throughput in GFLOP/s)."""
     w, f, k = config.width, config.feedforward, views
-    mlp = config.num_features * w + 2 * w * w
-    encoder = 4 * w * w + 2 * w * f
-    attention = 2 * k * w
-    per_slot = mlp + 2 * (encoder + attention)
-    return 2.0 * (k * per_slot + encoder + w * w + w * len(TARGETS))
+    mlp = k * (config.num_features * w + 2 * w * w)
+    views_encoder = k * (4 * w * w + 2 * w * f + 2 * k * w)
+    # Keys and values of every slot; the query, projection and feed-forward of the token alone.
+    token_encoder = (k + 1) * 2 * w * w + 2 * w * w + 2 * w * f + 2 * (k + 1) * w
+    return 2.0 * (mlp + views_encoder + token_encoder + w * w + w * len(TARGETS))
