@@ -295,16 +295,21 @@ def _inter_proxy(out: Path, scene: SimScene, config: SimConfig) -> trimesh.Trime
 
 # --- flights -----------------------------------------------------------------------------------
 
-def fly_and_reconstruct(directory: Path, scene: SimScene, spec: TrajectorySpec, config: SimConfig):
-    """Render the trajectory (resuming per image), then reconstruct it (once)."""
+def plan_flight(directory: Path, scene: SimScene, spec: TrajectorySpec, config: SimConfig) -> None:
+    """Write the trajectory's true poses (views.json) and the flight log's (recorded.json),
+    once: a resumed flight keeps the poses it started with."""
     directory.mkdir(parents=True, exist_ok=True)
-    camera = config.camera
     views_path, recorded_path = directory / "views.json", directory / "recorded.json"
     if not views_path.exists():
-        views = make_trajectory(scene, camera, spec)
+        views = make_trajectory(scene, config.camera, spec)
         recorded = recorded_poses(views, scene.name, spec.name, config)
         save_views(recorded_path, recorded, kind="recorded", pose_noise=config.pose_noise)
         save_views(views_path, views, kind="true", trajectory=dataclasses.asdict(spec))
+
+
+def fly_and_reconstruct(directory: Path, scene: SimScene, spec: TrajectorySpec, config: SimConfig):
+    """Render the trajectory (resuming per image), then reconstruct it (once)."""
+    plan_flight(directory, scene, spec, config)
     return reconstruct_flight(directory, scene, config)
 
 

@@ -47,10 +47,11 @@ from recon_core.sim.dataset import (
     SimConfig,
     build_scene,
     flight_gsd,
-    fly_and_reconstruct,
     load_sim_scene,
+    plan_flight,
     reconstruct_flight,
     recorded_poses,
+    render_flight,
 )
 from recon_core.sim.labels import align_to_truth, evaluate
 from recon_core.sim.scenes import FAMILIES
@@ -246,12 +247,14 @@ def _plan(config: PlannerEvalConfig, proxy: trimesh.Trimesh, planner: str, predi
 
 def scene_preflight(out: Path, scene, sim: SimConfig):
     """The scene's pre-flight as `learned_images` reads it: the rapid sparse oblique flight
-    the Inter proxy is made from (``sim.preflight``), flown once in ``out``/flights (for an
-    Inter proxy build_scene has flown it already), its images with the flight log's poses."""
+    the Inter proxy is made from (``sim.preflight``), rendered once in ``out``/flights (for an
+    Inter proxy build_scene has flown it already), its images with the flight log's poses.
+    Only the images are read, so it is not reconstructed here."""
     from recon_core.prediction.image_branch import load_preflight_dir
 
     directory = out / "flights" / scene.name / sim.preflight.name
-    fly_and_reconstruct(directory, scene, sim.preflight, sim)
+    plan_flight(directory, scene, sim.preflight, sim)
+    render_flight(directory, scene, load_views(directory / "views.json"), sim)
     return load_preflight_dir(directory)
 
 
