@@ -243,6 +243,26 @@ def test_eval_predictor_on_a_split_the_dataset_lacks_names_the_splits_it_has(tra
         evaluate_predictor(dataset, run / WEIGHTS, split="val_2")
 
 
+def test_the_summary_table_groups_rows_by_family_and_counts_where_learned_beats_both():
+    from recon_core.learning.evaluate import summary_table
+
+    def row(scene, family, proxy, learned, smith, visible):
+        return {"scene": scene, "family": family, "proxy": proxy, "target": "completeness",
+                "spearman": {"learned": learned, "learned_images": None, "smith": smith,
+                             "visible_count": visible}}
+
+    result = {"rows": [row("industrial_0", "industrial", "box", 0.6, 0.5, 0.4),
+                       row("industrial_1", "industrial", "box", 0.4, 0.5, float("nan")),
+                       row("denhaag_0", "cityjson", "box", 0.3, float("nan"), 0.2)],
+              "mean": {"completeness": {"n_rows": 3, "spearman": {
+                  "learned": 0.433, "learned_images": None, "smith": 0.5, "visible_count": 0.3}}}}
+    lines = summary_table(result).splitlines()
+    assert "| industrial | completeness | box | 2 | 0.500 | - | 0.500 | 0.400 | 1 of 2 |" in lines
+    # A CityJSON scene is its own group, named; a NaN heuristic (it ranks nothing) is beaten.
+    assert "| denhaag_0 (CityJSON) | completeness | box | 1 | 0.300 | - | - | 0.200 | 1 of 1 |" in lines
+    assert "Over all 3 completeness rows: learned 0.433, smith 0.500, visible_count 0.300." in lines
+
+
 def test_train_command_and_config_errors(tmp_path):
     (tmp_path / "bad.json").write_text(json.dumps({"preset": "tiny", "epochs": 3}))
     with pytest.raises(ValueError, match="unknown training config fields"):

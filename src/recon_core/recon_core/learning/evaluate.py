@@ -186,6 +186,13 @@ def _increase(values: np.ndarray, baseline: np.ndarray) -> dict:
 PREDICTOR_COLUMNS = ("learned", "learned_images") + BASELINES
 
 
+def _scene_group(row: dict) -> str:
+    """A row's group in the tables: its procedural family, or for a scene made from a
+    CityJSON file (family "cityjson") the scene itself, since such scenes share no family."""
+    family = row.get("family", row["scene"])
+    return f"{row['scene']} (CityJSON)" if family == "cityjson" else family
+
+
 def summary_table(result: dict) -> str:
     """The evaluation as the README's tables: per (scene family, target, proxy level) the
     number of rows, each predictor's mean Spearman over them ('-': none finite), and on how
@@ -196,7 +203,7 @@ def summary_table(result: dict) -> str:
     groups: dict[tuple, list[dict]] = {}
     for row in sorted(result["rows"], key=lambda r: (TARGETS.index(r["target"]),
                                                      proxies.index(r["proxy"]))):
-        groups.setdefault((row.get("family", row["scene"]), row["target"], row["proxy"]), []).append(
+        groups.setdefault((_scene_group(row), row["target"], row["proxy"]), []).append(
             row["spearman"])
 
     def mean(values) -> str:
@@ -205,7 +212,7 @@ def summary_table(result: dict) -> str:
 
     lines = ["| scenes | target | proxy | rows | " + " | ".join(PREDICTOR_COLUMNS)
              + " | rows learned wins |", "|---" * (5 + len(PREDICTOR_COLUMNS)) + "|"]
-    for family in dict.fromkeys(r.get("family", r["scene"]) for r in result["rows"]):
+    for family in dict.fromkeys(_scene_group(r) for r in result["rows"]):
         for (group_family, target, proxy), rhos in groups.items():
             if group_family != family:
                 continue
