@@ -674,11 +674,13 @@ def test_elimination_out_of_time_meets_the_image_budget_in_one_step(small):
     assert runs["out of time"][2] < runs["unlimited"][2] / 5, runs
 
 
-@pytest.mark.parametrize("predictor, threshold", [("smith", 3.0), ("learned", 0.1)])
-def test_probed_elimination_removes_the_same_views_for_less_work(small, predictor, threshold,
-                                                                 monkeypatch):
+@pytest.mark.parametrize("predictor", ["smith", "learned"])
+def test_probed_elimination_removes_the_same_views_for_less_work(small, predictor, monkeypatch):
     """The threshold rule's probe (a few weak points predicted first) keeps the removals and
-    their order, and predicts fewer points."""
+    their order, and predicts fewer points; and the rule runs to its end: no view left could
+    go. The learned predictor can rise when a view goes, so a stale redundancy is no upper
+    bound there (before that was handled, the probe kept a view the exact rule removed). The
+    threshold is a quantile of the start's values, whatever the predictor's scale."""
     from recon_core.planning import optimise
 
     rng = np.random.default_rng(3)
@@ -689,9 +691,12 @@ def test_probed_elimination_removes_the_same_views_for_less_work(small, predicto
         evaluator = IncrementalEvaluator(small.samples.positions, small.samples.normals, CAMERA,
                                          small.caster, make_predictor(predictor))
         evaluator.add(poses)
+        threshold = float(np.quantile(evaluator.values[evaluator.views_per_point() > 0], 0.2))
         work = evaluator.points_predicted
         optimise.eliminate_redundant(evaluator, threshold, 0, lambda: None)
         runs[probe] = (evaluator.slots, evaluator.values, evaluator.points_predicted - work)
+        assert all(optimise.redundancy(evaluator, slot, threshold) < threshold
+                   for slot in evaluator.slots)
     assert 0 < len(runs[0][0]) < len(poses)  # some views went, some stayed
     assert runs[8][0] == runs[0][0]
     np.testing.assert_array_equal(runs[8][1], runs[0][1])

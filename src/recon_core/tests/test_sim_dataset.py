@@ -422,13 +422,15 @@ def test_the_image_branch_trains_on_the_dataset_and_fills_the_eval_column(tiny, 
     assert any(abs(r["learned_images"] - r["learned"]) > 1e-4 for r in completeness)  # it trained
     assert result["mean"]["completeness"]["learned_images_rows"] == len(completeness)
 
-    # The monotone penalty, on the same tables and feature network: fewer of the validation
-    # points' predictions rise when half their views go.
+    # The monotone penalty, on the same tables and feature network: the validation points'
+    # predictions rise less when half their views go. (The share rising by over 0.05 can be
+    # the frozen spatial network's alone: with the weights shipped on 2026-12-22 it was the
+    # same with and without the penalty.)
     penalised = train_images(dataclasses.replace(
         config, out=str(tmp_path / "penalised"), monotone_weight=20.0,
         feature_weights=str(run / "image_features.pt"), cache_dir=str(run / "cache")), command="test")
 
-    def last_share(record):
-        return json.loads(record["history"])[-1]["val_rises_with_fewer_views"]
+    def last_rise(record):
+        return json.loads(record["history"])[-1]["val_mean_rise_with_fewer_views"]
 
-    assert 0.0 <= last_share(penalised) < last_share(record), (last_share(record), last_share(penalised))
+    assert 0.0 <= last_rise(penalised) < last_rise(record), (last_rise(record), last_rise(penalised))

@@ -98,7 +98,9 @@ class ImageTrainConfig:
     """Weight of the penalty on a prediction that rises when half a point's views are taken
     away (learning.config.TrainConfig.monotone_weight): each point's table row also holds the
     frozen spatial network's token and logit from a random half of its views; 0 = off. The
-    log's val_rises_with_fewer_views is measured either way."""
+    log's val_rises_with_fewer_views (the share of validation points whose logit rises by
+    over 0.05) and val_mean_rise_with_fewer_views (the mean of max(0, rise), what the penalty
+    lowers) are measured either way."""
     threads: int = 0
     """torch CPU threads; 0 = torch's default."""
     device: str = "auto"
@@ -556,8 +558,9 @@ def train_images(config: ImageTrainConfig, resume: bool = True, command: str = "
             seen += len(points)
         val_logits = _predict_branch(branch, val_table, device)
         scores = _file_spearman(val_logits, val_table)
-        scores["val_rises_with_fewer_views"] = float(np.mean(
-            _predict_branch(branch, val_table, device, fewer=True) > val_logits + 0.05))
+        rise = _predict_branch(branch, val_table, device, fewer=True) - val_logits
+        scores["val_rises_with_fewer_views"] = float(np.mean(rise > 0.05))
+        scores["val_mean_rise_with_fewer_views"] = float(np.mean(np.maximum(rise, 0.0)))
         row = {"epoch": epoch + 1, "train_loss": total / max(seen, 1), **scores,
                "epoch_seconds": time.perf_counter() - epoch_started}
         history.append(row)

@@ -118,11 +118,16 @@ def eliminate_redundant(evaluator: IncrementalEvaluator, threshold: float, max_v
     ``remove_redundant`` False only the budget is enforced; ``on_removed()`` is called after
     each removal (progress feedback). Returns how many were removed.
 
-    A lazy max-heap keeps the redundancies: removing a view can only lower the values of the
-    points it saw, so a stale entry is an upper bound and is recomputed only when it reaches
-    the top. Once the budget is spent, the views still over ``max_views`` go in one step,
-    most redundant first by the values known then (views whose redundancy was not computed
-    in time go last), so a dense start meets the image budget without overrunning the time.
+    A lazy max-heap keeps the redundancies, each recomputed when it reaches the top after a
+    removal changed its points. Where removing a view can only lower the others' values (the
+    predictor's ``views_only_raise``: Smith's, the view count), a stale entry is an upper
+    bound, so the rule ends when the top falls under the threshold. A learned predictor can
+    rise when a view goes, so there every stale entry is recomputed first, and the rule goes
+    on if one reaches the threshold: the views removed do not depend on the order in which
+    redundancies were computed, nor on probing. Once the budget is spent, the views still
+    over ``max_views`` go in one step, most redundant first by the values known then (views
+    whose redundancy was not computed in time go last), so a dense start meets the image
+    budget without overrunning the time.
     """
     budget = budget or Budget()
     candidates = evaluator.slots if slots is None else list(slots)
@@ -139,29 +144,49 @@ def eliminate_redundant(evaluator: IncrementalEvaluator, threshold: float, max_v
                      edits))
     heapq.heapify(heap)
     removed = 0
-    alive = set(candidates)
+    views_only_raise = getattr(evaluator.predictor, "views_only_raise", False)
+
+    def stale(slot: int, stamp: int) -> bool:
+        seen = evaluator.seen_by(slot)
+        return bool(len(seen)) and changed_at[seen].max() > stamp
+
+    def refresh_stale() -> bool:
+        """Recompute every stale entry (until the budget ends); True when one reaches the
+        threshold."""
+        risen = False
+        for index, (_, slot, stamp) in enumerate(heap):
+            check_canceled()
+            if budget.expired():
+                break
+            if stale(slot, stamp):
+                value = redundancy(evaluator, slot, threshold, probe)
+                heap[index] = (-value, slot, edits)
+                risen |= value >= threshold
+        heapq.heapify(heap)
+        return risen
+
     while heap:
         check_canceled()
         over_budget = bool(max_views) and len(evaluator) > max_views
         if over_budget and budget.expired():
-            excess = [slot for _, slot, _ in sorted(heap) if slot in alive][:len(evaluator) - max_views]
+            excess = [slot for _, slot, _ in sorted(heap)][:len(evaluator) - max_views]
             evaluator.remove(excess)
             return removed + len(excess)
         if not over_budget and budget.expired():
             break
-        negative, slot, stamp = heapq.heappop(heap)
-        if slot not in alive:
-            continue
+        negative, slot, stamp = heap[0]
+        if not over_budget and (not remove_redundant or -negative < threshold):
+            if remove_redundant and not views_only_raise and refresh_stale():
+                continue
+            break
+        heapq.heappop(heap)
         seen = evaluator.seen_by(slot)
-        if len(seen) and changed_at[seen].max() > stamp:
+        if stale(slot, stamp):
             heapq.heappush(heap, (-redundancy(evaluator, slot, threshold, probe), slot, edits))
             continue
-        if not over_budget and (not remove_redundant or -negative < threshold):
-            break
         edits += 1
         changed_at[seen] = edits
         evaluator.remove([slot])
-        alive.discard(slot)
         removed += 1
         if on_removed is not None:
             on_removed()

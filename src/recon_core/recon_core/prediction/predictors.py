@@ -137,6 +137,10 @@ def default_predictor() -> str:
 
 @register_predictor("smith", "Smith et al. 2018 pairwise heuristic (sum over view pairs)")
 class SmithPredictor:
+    views_only_raise = True
+    """A view added never lowers a point's value (a sum of non-negative pair terms); the
+    planners' elimination relies on it where it holds (planning/optimise.py)."""
+
     def __init__(self, options: PredictorOptions | None = None, config: SmithConfig | None = None):
         self.config = config or SmithConfig()
 
@@ -151,6 +155,9 @@ class SmithPredictor:
 
 @register_predictor("visible_count", "number of views that see the point")
 class VisibleCountPredictor:
+    views_only_raise = True
+    """A view added never lowers a count."""
+
     def __init__(self, options: PredictorOptions | None = None):
         pass
 
