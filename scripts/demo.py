@@ -66,6 +66,10 @@ def write_params(path: Path, nodes: list[str], out: Path, args: argparse.Namespa
     params["/view_planner"]["ros__parameters"].update(
         flight_altitude=args.altitude, sample_spacing=args.sample_spacing,
         preflight_dir=preflight,
+        # sim_camera renders each photo on the same cores as everything else, so on a loaded
+        # 2-core machine its images trailed the photo count by more than the default 10 s
+        # (14 of 16 arrived in a CI run): the held vehicle waits for them instead.
+        inflight_wait_s=30.0,
         planner_parameters=yaml.safe_dump({"iterative": {"time_limit_s": args.planning_time}}))
     params["/recon_predictor"]["ros__parameters"].update(preflight_dir=preflight)
     params["/mission_bridge"]["ros__parameters"].update(
