@@ -50,7 +50,11 @@ def test_stream_faults_are_counted_and_skipped(tmp_path, preflight):
     assert builder.frames == 1
     assert builder.add_image(2.0, raw, 400, 300, "rgb8") is None  # its pose is 0.3 s away:
     builder.add_pose(2.3, views.positions[1], views.rotations[1])
-    assert builder.add_image(5.0, raw, 400, 300, "rgb8") is None  # 3 s later it gives up
+    assert builder.add_image(5.0, raw, 400, 300, "rgb8") is None
+    # Images 3 s on do not end the wait (poses may trail images); the pose stream does: at
+    # 4.5 s it is over 2 s past the image at 2.0 s, and that one is given up.
+    assert builder.progress()["waiting_for_pose"] == 2
+    builder.add_pose(4.5, views.positions[2], views.rotations[2])
     assert builder.add_image(-2.0, raw, 400, 300, "bgr8") == "out of order"
     assert builder.frames == 1
     assert builder.skipped == {"unsupported encoding": 1, "malformed image": 1,

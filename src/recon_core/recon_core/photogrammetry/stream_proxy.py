@@ -11,7 +11,8 @@ stream ends.
 What cannot be used is counted under a named reason and skipped, never raised: an unsupported
 encoding or malformed image, an image before any camera intrinsics, a stamp seen before
 (duplicate), an image older than the newest paired one by more than ``max_lag_s`` (out of order
-beyond what the pose buffer holds), an image whose pose never comes within the tolerance.
+beyond what the pose buffer holds), an image whose pose never comes within the tolerance
+(the pose stream went ``max_lag_s`` past it).
 """
 
 from __future__ import annotations
@@ -42,8 +43,10 @@ class StreamProxyConfig:
     stamp_tolerance_s: float = 0.05
     """Largest gap between an image's stamp and its pose's."""
     max_lag_s: float = 5.0
-    """An image waits this long (in stream time) for its pose, and an image older than the
-    newest paired one by more than this is out of order."""
+    """An image waits for its pose until the pose stream is this far past it (in stream
+    time), and an image older than the newest paired one by more than this is out of order.
+    The images' own stamps do not end the wait: on a loaded machine, or a bag played fast,
+    the poses may trail the images by more than this in stream time."""
     min_images: int = 8
     """Paired frames needed before a build is tried."""
     max_images: int = 1000
@@ -140,7 +143,7 @@ class StreamProxyBuilder:
         index = bisect.bisect(self._pose_stamps, stamp_s)
         self._pose_stamps.insert(index, float(stamp_s))
         self._poses.insert(index, (position, rotation))
-        self._pair_pending(latest=stamp_s)
+        self._pair_pending()
 
     def add_image(self, stamp_s: float, data: bytes | np.ndarray, width: int, height: int,
                   encoding: str) -> str | None:
@@ -171,7 +174,7 @@ class StreamProxyBuilder:
         cv2.imwrite(str(path), np.ascontiguousarray(bgr))
         self._stamps.add(float(stamp_s))
         self._pending.append((float(stamp_s), path))
-        self._pair_pending(latest=stamp_s)
+        self._pair_pending()
         return None
 
     def _image_problem(self, stamp_s, data, width, height, encoding) -> str | None:
@@ -189,14 +192,16 @@ class StreamProxyBuilder:
             return "over the image limit"
         return None
 
-    def _pair_pending(self, latest: float) -> None:
-        """Pair waiting images with their nearest pose; give up on those too old to get one."""
+    def _pair_pending(self) -> None:
+        """Pair waiting images with their nearest pose; give up on those the pose stream has
+        passed by more than ``max_lag_s``."""
+        newest_pose = self._pose_stamps[-1] if self._pose_stamps else -np.inf
         still = []
         for stamp, path in self._pending:
             pose = self._nearest_pose(stamp)
             if pose is not None:
                 self._frames.append((stamp, path, *pose))
-            elif latest - stamp > self.config.max_lag_s:
+            elif newest_pose - stamp > self.config.max_lag_s:
                 self.skipped["no pose within the tolerance"] += 1
                 path.unlink(missing_ok=True)
             else:
