@@ -54,11 +54,16 @@ def test_sigint_during_a_plan_stops_the_process_within_seconds(isolated_ros, tmp
         goal.home.x, goal.home.y, goal.home.z = 25.0, 25.0, 1.0  # open ground: the origin is by a wall
         feedback = []
         deadline = time.monotonic() + 60.0
+        sent = None
         while not feedback and time.monotonic() < deadline:  # the planner may still lack the proxy
-            sent = action.send_goal_async(goal, feedback_callback=feedback.append)
+            # A goal not yet answered is waited for, not sent again: on a loaded machine the
+            # first one's feedback could arrive while a second was pending.
+            sent = sent or action.send_goal_async(goal, feedback_callback=feedback.append)
             executor.spin_until_future_complete(sent, timeout_sec=10.0)
-            handle = sent.result()
-            if handle is None or not handle.accepted:
+            if not sent.done():
+                continue
+            handle, sent = sent.result(), None
+            if not handle.accepted:
                 time.sleep(0.5)
                 continue
             answer = handle.get_result_async()
