@@ -29,8 +29,8 @@ Three departures from the paper, for the photogrammetry chain that judges the pl
   half the budget in the grid, 0.870 with 70 % at Smith's safe height, 0.882 at the flight
   altitude (0.885 after the chain's dense-range fix). The grid does most of that work there:
   Smith's nadir lawn-mower alone, 99 images with no adjustment, scores 0.880. On the Den Haag
-  block this planner with the learned predictor is the best plan measured, 0.913 with 120
-  images (README, "Planners judged by simulated reconstruction").
+  block this planner with the learned predictor was the best plan, 0.913 with 120 images
+  (docs/planner_tables_history.md, made with the weights shipped before 2026-12-22).
 * Stereo partners: the chain's dense stage matches rectified pairs whose optical axes and
   triangulation angle are small, and keeps a point only where two pairs agree; isolated views,
   which the paper's score favours, reconstruct next to nothing (same scene and predictor:
