@@ -238,12 +238,16 @@ def test_bridge_lifecycle_transitions(graph):
     views_msg = _views_msg(empty)
     assert not send_goal(graph, "execute", mission_goal(views_msg, False))[0], "unconfigured accepts"
 
+    bridge_log = graph["out"] / "logs" / "mission_bridge.log"
+    attempts_before = bridge_log.read_text().count("link attempt")
     started = time.monotonic()
     assert not transition(graph, Transition.TRANSITION_CONFIGURE), "configured without a vehicle"
     assert bridge_state(graph) == "unconfigured"
     # Two attempts of CONNECT_TIMEOUT_S and their backoffs take 5.5 s by design; the slack is for
-    # a loaded machine. A default 10 s timeout, or more retries, would take 20 s or more.
+    # a loaded machine. A default 10 s timeout would take 20 s or more.
     assert time.monotonic() - started < 2 * CONNECT_TIMEOUT_S + 1.5 + 10.0
+    # link_retries 1: exactly two attempts, each logged (a third would show here).
+    assert bridge_log.read_text().count("link attempt") - attempts_before == 2, bridge_log.read_text()
 
     graph["fleet"].start()
     assert transition(graph, Transition.TRANSITION_CONFIGURE)

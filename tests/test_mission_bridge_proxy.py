@@ -10,6 +10,7 @@ import pytest
 import trimesh
 from ros_helpers import bridge_and_vehicle, wait_for
 
+from recon_core.flight.mission import MAV_CMD_NAV_WAYPOINT
 from recon_core.geometry.camera import CameraModel, ViewSet
 from recon_core.geometry.frames import gimbal_to_optical
 from recon_core.msgconv import fill_mesh, fill_viewpoints
@@ -41,9 +42,13 @@ def test_an_unusable_proxy_refuses_missions_until_a_usable_one_arrives(isolated_
         views = ViewSet(positions, np.repeat(gimbal_to_optical(0.0, -90.0)[None], 3, axis=0),
                         CameraModel.from_hfov(800, 600, 70.0))
         action = ActionClient(node, ExecuteMission, "/mission_bridge/execute")
+
+        def waypoints_held():
+            return sum(item.command == MAV_CMD_NAV_WAYPOINT for item in vehicle.mission_items)
+
         assert action.wait_for_server(timeout_sec=60.0), bridge.output()
 
-        def upload_only():
+        def upload_only(views):
             sent = action.send_goal_async(
                 ExecuteMission.Goal(viewpoints=fill_viewpoints(ViewpointArray(), views), start=False))
             executor.spin_until_future_complete(sent, timeout_sec=10.0)
@@ -57,20 +62,25 @@ def test_an_unusable_proxy_refuses_missions_until_a_usable_one_arrives(isolated_
         proxy.publish(fill_mesh(ProxyMesh(), ground))
         wait_for(lambda: bridge.output().count("proxy received") == 1 and "active:" in bridge.output(),
                  60.0, "the bridge active, with the proxy", bridge)
-        assert upload_only().error_code == ExecuteMission.Result.OK, bridge.output()
+        first = upload_only(views)
+        # OK is also the field's default: the vehicle's mission is what says it was uploaded.
+        assert first.error_code == ExecuteMission.Result.OK, bridge.output()
+        assert first.message.startswith("uploaded 3 viewpoints") and waypoints_held() == 3, first.message
 
         broken = fill_mesh(ProxyMesh(), ground)
         broken.vertices[0] = float("nan")
         proxy.publish(broken)
         wait_for(lambda: "refusing /proxy/mesh" in bridge.output(), 30.0, "the refusal", bridge)
-        refused = upload_only()
+        refused = upload_only(views.subset([0, 1]))
         assert refused.error_code == ExecuteMission.Result.VALIDATION_FAILED, refused.message
         assert "refused" in refused.message and "NaN" in refused.message
+        assert waypoints_held() == 3  # nothing reached the vehicle
 
         proxy.publish(fill_mesh(ProxyMesh(), ground))
         wait_for(lambda: bridge.output().count("proxy received") == 2, 30.0, "the new proxy", bridge)
-        again = upload_only()
+        again = upload_only(views.subset([0, 1]))
         assert again.error_code == ExecuteMission.Result.OK, again.message
+        wait_for(lambda: waypoints_held() == 2, 5.0, "the two-view mission on the vehicle", bridge)
     finally:
         executor.shutdown()
         node.destroy_node()

@@ -129,11 +129,10 @@ def test_a_published_preflight_becomes_a_proxy(ros_context, tmp_path):
     # Roofs stand 6-10 m up here: the proxy holds them, and its ground lies at the given height.
     assert 5.0 < vertices[:, 2].max() < 12.0 and vertices[:, 2].min() == pytest.approx(0.0, abs=1e-3)
     seen = progress[-1]
-    # Every real frame paired (best-effort DDS on loopback loses none of 60 here); the faults
-    # are counted under their reasons.
+    # Nearly every frame arrives (a loaded builder may let its queue of 50 overflow), and each
+    # that does is paired with its pose: the only frames skipped are the two faults.
     assert seen["paired"] >= 0.9 * len(views), seen
-    assert seen["skipped"].get("duplicate stamp") == 1, seen
-    assert seen["skipped"].get("unsupported encoding") == 1, seen
+    assert seen["skipped"] == {"duplicate stamp": 1, "unsupported encoding": 1}, seen
     assert "images" in answer.message and "registered" in answer.message
     # The frames the proxy came from, left as a pre-flight folder for the image branch.
     from recon_core.prediction.image_branch import load_preflight_dir

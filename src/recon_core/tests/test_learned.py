@@ -176,8 +176,11 @@ def test_learned_is_served_in_chunks_with_the_same_values(served):
         for batch, target in ((7, "completeness"), (5000, "completeness"), (5000, "accuracy"))]
     np.testing.assert_allclose(results[0].values, results[1].values, rtol=1e-4, atol=1e-6)
     assert results[0].visible_views.max() > SMALL.max_views  # the cap was exercised
-    assert np.all((results[1].values >= 0) & (results[1].values <= 1))
-    assert np.all(results[2].values > 0) and np.ptp(results[2].values) > 0
+    # The target picks the network's output: in normalised units the served accuracy is not
+    # the completeness column (the decoders clip and exponentiate, so ranges prove nothing).
+    normalised = {t: SCALES[t].encode(r.values) for t, r in zip(("completeness", "accuracy"), results[1:])}
+    assert np.ptp(normalised["accuracy"]) > 0
+    assert not np.allclose(normalised["accuracy"], normalised["completeness"], atol=1e-3)
 
 
 def test_learned_errors_are_codes(served, tmp_path):

@@ -142,7 +142,11 @@ def test_two_planners_flown_scored_and_resumed(tmp_path):
             precision = np.mean(truth["accuracy"] <= report["threshold_m"])
             recall = np.mean(truth["completeness"] <= report["threshold_m"])
         assert np.isclose(run["precision"], precision) and np.isclose(run["recall"], recall)
-        assert abs(run["georeferencing"]["scale_error"]) < 0.15
+        # The similarity fit ran and was kept (a fit that runs off becomes a translation).
+        georeferencing = run["georeferencing"]
+        assert georeferencing["model"] == "similarity" and georeferencing["iterations"] > 0
+        assert georeferencing["rms_after_m"] < georeferencing["rms_before_m"], georeferencing
+        assert abs(georeferencing["scale_error"]) < 0.05, georeferencing
     assert report["runs"][0]["f_score"] > 0.1  # the Smith plan reconstructs the scene
     saved = json.loads((tmp_path / "eval.json").read_text())
     assert saved == json.loads(json.dumps(report))

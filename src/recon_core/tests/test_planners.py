@@ -565,13 +565,15 @@ def test_bad_requests_get_clear_codes(small, planner, change, code, words):
         parameters = {"zhou2020": {"init_spacing": -1.0}, "iterative": {"max_iterations": -1}}[planner]
         words = next(iter(parameters))
     if planner == "zhou2020" and "flight time" in words:
-        words = ""  # what it runs out of first varies (the code is what is asked)
+        # Cut to the time, its few views may see no point twice (the budget is still named).
+        words = ("flight time", "from two views")
     request = PlanRequest(camera=CAMERA, planner=planner, constraints=constraints,
                           parameters={**FAST[planner], **parameters}, **change)
     with pytest.raises(PlanningError) as caught:
         plan_acquisition(small, request)
     assert caught.value.code == code
-    assert words in caught.value.message
+    assert any(w in caught.value.message for w in ((words,) if isinstance(words, str) else words)), \
+        caught.value.message
 
 
 def test_an_empty_proxy_is_refused():

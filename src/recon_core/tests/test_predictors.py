@@ -72,8 +72,12 @@ def test_engine_codes_and_default_samples():
     assert near.values.max() == 0  # views are 30 m away
 
 
-def test_registry_is_one_entry_per_predictor():
+def test_registry_is_one_entry_per_predictor(monkeypatch, tmp_path):
+    from recon_core.prediction import predictors
+
     assert {"smith", "visible_count", "learned"} <= set(PREDICTORS)
     assert SHIPPED_WEIGHTS.is_file() and default_predictor() == "learned"  # the weights ship
+    monkeypatch.setattr(predictors, "SHIPPED_WEIGHTS", tmp_path / "absent.pt")
+    assert default_predictor() == "smith"  # a checkout without them falls back
     with pytest.raises(ValueError, match="twice"):
         register_predictor("smith", "duplicate")(object)

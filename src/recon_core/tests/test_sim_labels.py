@@ -1,6 +1,7 @@
 """Ground-truth labels on geometry whose answers are known by construction."""
 
 import numpy as np
+import pytest
 import trimesh
 from helpers import touching_houses_on_terrain
 
@@ -111,22 +112,29 @@ def test_alignment_recovers_a_georeferencing_error_despite_outliers():
     assert abs(alignment.scale * 1.002 - 1.0) < 5e-4
     assert abs(alignment.rotation_deg - 0.3) < 0.05
     assert alignment.rms_after_m < 0.5 * alignment.rms_before_m
+    assert alignment.model == "similarity"
     before = evaluate(cloud, truth, points[::5], threshold=0.05).quality.precision
     after = evaluate(alignment.apply(cloud), truth, points[::5], threshold=0.05).quality.precision
     assert before < 0.5 < 0.9 < after, (before, after)
 
 
-def test_alignment_of_a_few_hundred_roof_points_does_not_collapse():
-    """A sparse plan's cloud (126 points near one roof level) once drove the scale of the
-    similarity to 5e-5: a cloud shrunk to a point lies on the surface everywhere."""
+def test_a_few_hundred_roof_points_are_aligned_by_a_translation_not_collapsed():
+    """A sparse plan's cloud (126 points near one roof level) fixes neither its scale nor its
+    rotation: the similarity fit drifts (it once shrank the cloud to a point, which lies on
+    the surface everywhere), so a translation is fitted instead, and it recovers a known
+    vertical shift exactly."""
     from pathlib import Path
 
     from recon_core.sim.dataset import SceneSpec, load_sim_scene
-    from recon_core.sim.labels import ALIGN_MAX_SCALE_ERROR, align_to_truth
+    from recon_core.sim.labels import align_to_truth
 
     cloud = np.loadtxt(Path(__file__).parent / "data" / "sparse_roof_cloud.xyz")
     scene = load_sim_scene(SceneSpec("residential_0", "residential", seed=0, size_m=60.0))
     alignment = align_to_truth(cloud, scene.mesh)
-    assert abs(alignment.scale - 1.0) <= ALIGN_MAX_SCALE_ERROR
+    assert alignment.model == "translation" and alignment.iterations > 0, alignment
+    assert alignment.rms_after_m < 0.75 * alignment.rms_before_m, alignment
     aligned = alignment.apply(cloud)
-    assert np.ptp(aligned, axis=0).max() > 0.5 * np.ptp(cloud, axis=0).max()
+    assert np.ptp(aligned, axis=0) == pytest.approx(np.ptp(cloud, axis=0))
+    # The roof fixes the height: the same cloud 0.3 m higher lands in the same place.
+    raised = align_to_truth(cloud + [0.0, 0.0, 0.3], scene.mesh).apply(cloud + [0.0, 0.0, 0.3])
+    assert np.abs(raised - aligned)[:, 2].max() < 0.01

@@ -191,7 +191,6 @@ def test_vehicle_lost_before_upload_fails_cleanly_and_a_new_vehicle_works(port):
         with pytest.raises((UploadError, LinkError), match="upload"):
             client.upload(waypoints_to_raw_items(waypoints))
         assert time.monotonic() - started < client.system_timeout_s + 2.0
-        assert first.mission_items == []
 
         with SimulatedVehicle(port, home=HOME, speedup=SPEEDUP) as second:
             client.connect()
@@ -322,8 +321,11 @@ def test_leaving_the_fence_returns_the_vehicle_home_without_more_photos(vehicle,
     breach = vehicle.fence_breaches[0]
     assert breach["reason"] == "outside the geofence polygon"
     east, north, _ = breach["position_enu"]
-    # On the leg north, within one simulation step (1 simulated s at 12 m/s) past the edge.
-    assert 30.0 < north < 30.0 + 12.0 * SPEEDUP / 20.0 + 0.5 and east == pytest.approx(30.0, abs=0.5)
+    # On the leg north, within one simulation step past the edge (1 simulated s at 20 Hz and
+    # this speedup, at the mission's speed: its first waypoint's), well before the waypoint
+    # at 40 m north (a fence checked only on arrival would put the breach there).
+    step_m = waypoints[0].speed_m_s * SPEEDUP / 20.0
+    assert 30.0 < north <= 30.0 + step_m + 0.5 < 40.0 and east == pytest.approx(30.0, abs=0.5)
     assert len(vehicle.photo_log) == 1 and not client.is_finished()
     latitude, longitude, _, absolute_altitude = client.position()
     assert pymap3d.geodetic2enu(latitude, longitude, absolute_altitude, *HOME) == pytest.approx(

@@ -638,7 +638,16 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
         if over_time:
             keep = min(keep, int(len(views) * 0.95 * constraints.max_flight_time_s / flight_time))
         views = _trim(views, max(1, keep), context, request, progress)
-        ordered, climbs, unreachable = reachable_tour(views, context, request, progress)
+        try:
+            ordered, climbs, unreachable = reachable_tour(views, context, request, progress)
+        except UnreachableView as error:  # say that it was the budget that left these views
+            budget = " and ".join(
+                ([f"at most {limit} images"] if over_images else [])
+                + ([f"a flight time of at most {constraints.max_flight_time_s:.0f} s"]
+                   if over_time else []))
+            raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
+                                f"the budget ({budget}) leaves {len(views)} of the views, and "
+                                f"{error.message}") from None
         path, length, flight_time = _flight_time(ordered, request)
     if constraints.max_flight_time_s and flight_time > constraints.max_flight_time_s:
         raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,

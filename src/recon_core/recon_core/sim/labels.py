@@ -153,6 +153,10 @@ class Alignment:
     rms_after_m: float
     points_used: int
     iterations: int
+    model: str = "similarity"
+    """What was fitted: "similarity" (7 dof), or "translation" (3 dof) where the similarity
+    ran off (a cloud whose shape fixes neither its scale nor its rotation, e.g. a few hundred
+    points on one roof)."""
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         return self.scale * np.asarray(points, float) @ self.rotation.T + self.translation
@@ -162,12 +166,14 @@ class Alignment:
                 "offset_norm_m": float(np.linalg.norm(self.offset_m)),
                 "scale_error": float(self.scale - 1.0), "rotation_deg": float(self.rotation_deg),
                 "rms_before_m": self.rms_before_m, "rms_after_m": self.rms_after_m,
-                "points_used": self.points_used, "iterations": self.iterations}
+                "points_used": self.points_used, "iterations": self.iterations,
+                "model": self.model}
 
 
-ALIGNMENT_VERSION = 2
-"""Bumped when align_to_truth changes what it returns (2: the trust region): a dataset run
-resumed over flights aligned by another version aligns and labels them again."""
+ALIGNMENT_VERSION = 3
+"""Bumped when align_to_truth changes what it returns (2: the trust region; 3: a similarity
+that runs off is replaced by a translation, not by no alignment): a dataset run resumed over
+flights aligned by another version aligns and labels them again."""
 ALIGN_MAX_POINTS = 200_000
 """Points of the cloud the alignment fits (a seeded subset of larger clouds)."""
 ALIGN_MAX_DISTANCE_M = 1.0
@@ -178,7 +184,9 @@ Scaling a flat cloud about its centroid leaves its point-to-plane residuals unch
 cloud of a few hundred roof and ground points once took a step that shrank it to a point."""
 ALIGN_MAX_SCALE_ERROR = 0.15
 """A similarity farther than this from scale 1 is no georeferencing error (GNSS-fitted
-flights are off by a few %): the alignment has failed and the cloud is left as it was."""
+flights are off by a few %): the fit has run off, and a translation replaces it."""
+ALIGN_MAX_ROTATION_DEG = 5.0
+"""Likewise for the rotation (GNSS-fitted flights are off by well under a degree)."""
 
 
 def _identity_alignment(points_used: int) -> Alignment:
@@ -199,14 +207,30 @@ def align_to_truth(points: np.ndarray, true_mesh: trimesh.Trimesh, max_iteration
     start of each of the ``stages`` (capped at ALIGN_MAX_DISTANCE_M) and fixed within it: a
     trim that follows the median every round rewards shrinking the cloud (it sheds the edges
     it then misfits), which drifted a nadir flight's scale by 8 % in 100 rounds. Point-to-point
-    ICP slides along the ground far too slowly. Steps are bounded (ALIGN_MAX_STEP_SCALE), and
-    fewer than 50 points, or a fit beyond ALIGN_MAX_SCALE_ERROR, leave the cloud as is.
+    ICP slides along the ground far too slowly. Steps are bounded (ALIGN_MAX_STEP_SCALE). A
+    similarity beyond ALIGN_MAX_SCALE_ERROR or ALIGN_MAX_ROTATION_DEG has run off (the trust
+    region only slows a drift the cloud's shape does not stop): a translation (3 dof) is fitted
+    instead. Fewer than 50 points leave the cloud as is.
     """
     points = np.asarray(points, float).reshape(-1, 3)
     if len(points) > ALIGN_MAX_POINTS:
         points = points[np.random.default_rng(seed).choice(len(points), ALIGN_MAX_POINTS, replace=False)]
     if len(points) < 50:
         return _identity_alignment(len(points))
+    fit = _point_to_plane_icp(points, true_mesh, max_iterations, trim_factor, stages, "similarity")
+    if abs(fit.scale - 1.0) > ALIGN_MAX_SCALE_ERROR or fit.rotation_deg > ALIGN_MAX_ROTATION_DEG:
+        log.warning("similarity alignment to the truth ran off (scale %.3f, rotation %.1f deg after "
+                    "%d rounds): fitting a translation instead", fit.scale, fit.rotation_deg,
+                    fit.iterations)
+        fit = _point_to_plane_icp(points, true_mesh, max_iterations, trim_factor, stages,
+                                  "translation")
+    return fit
+
+
+def _point_to_plane_icp(points: np.ndarray, true_mesh: trimesh.Trimesh, max_iterations: int,
+                        trim_factor: float, stages: int, model: str) -> Alignment:
+    """The Gauss-Newton rounds of :func:`align_to_truth`, over the unknowns of ``model``
+    (scale, rotation, translation: columns 0, 1-3 and 4-6 of the system)."""
     vertices = np.ascontiguousarray(true_mesh.vertices, dtype=np.float64)
     faces = np.ascontiguousarray(true_mesh.faces, dtype=np.int64)
     face_normals = np.asarray(true_mesh.face_normals, dtype=np.float64)
@@ -214,6 +238,7 @@ def align_to_truth(points: np.ndarray, true_mesh: trimesh.Trimesh, max_iteration
     extent = max(float(np.sqrt(np.mean(np.sum((points - centroid) ** 2, axis=1)))), 1e-6)
     scale, rotation, translation = 1.0, np.eye(3), np.zeros(3)
     current = points
+    free = {"similarity": np.arange(7), "translation": np.arange(4, 7)}[model]
 
     def closest(cloud):
         squared, face, nearest = igl.point_mesh_squared_distance(np.ascontiguousarray(cloud), vertices, faces)
@@ -233,10 +258,13 @@ def align_to_truth(points: np.ndarray, true_mesh: trimesh.Trimesh, max_iteration
             arm = (current[inlier] - centroid) / extent  # unit-free lever arms condition the system
             normal = face_normals[face[inlier]]
             residual = np.einsum("ij,ij->i", normal, current[inlier] - nearest[inlier])
-            jacobian = np.column_stack([np.einsum("ij,ij->i", normal, arm), np.cross(arm, normal), normal])
+            jacobian = np.column_stack([np.einsum("ij,ij->i", normal, arm), np.cross(arm, normal),
+                                        normal])[:, free]
+            unknowns = jacobian.shape[1]
             hessian = jacobian.T @ jacobian
-            hessian += 1e-6 * np.trace(hessian) / 7.0 * np.eye(7)
-            step = -np.linalg.solve(hessian, jacobian.T @ residual)
+            hessian += 1e-6 * np.trace(hessian) / unknowns * np.eye(unknowns)
+            step = np.zeros(7)
+            step[free] = -np.linalg.solve(hessian, jacobian.T @ residual)
             largest = max(abs(step[0]), float(np.linalg.norm(step[1:4]))) / extent
             if largest > ALIGN_MAX_STEP_SCALE:
                 step *= ALIGN_MAX_STEP_SCALE / largest
@@ -250,16 +278,12 @@ def align_to_truth(points: np.ndarray, true_mesh: trimesh.Trimesh, max_iteration
             distance, face, nearest = closest(current)
             if np.linalg.norm(step[4:]) < 1e-4 and np.linalg.norm(step[:4]) / extent < 1e-6:
                 break
-    if abs(scale - 1.0) > ALIGN_MAX_SCALE_ERROR:
-        log.warning("alignment to the truth failed (scale %.3f after %d rounds): cloud left as is",
-                    scale, iterations)
-        return _identity_alignment(len(points))
     inlier = distance <= min(trim_factor * max(float(np.median(distance)), 1e-4), ALIGN_MAX_DISTANCE_M)
     rms_after = float(np.sqrt(np.mean(distance[inlier] ** 2))) if inlier.any() else float("nan")
     offset_m = scale * rotation @ centroid + translation - centroid
     angle = math.degrees(math.acos(float(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0))))
     return Alignment(float(scale), rotation, translation, offset_m, angle, rms_before, rms_after,
-                     int(inlier.sum()), iterations)
+                     int(inlier.sum()), iterations, model)
 
 
 def evaluate(reconstructed: np.ndarray, true_mesh: trimesh.Trimesh, truth_samples: np.ndarray,
