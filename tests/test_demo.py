@@ -42,6 +42,7 @@ def test_the_demo_runs_the_onsite_loop_and_reports_it(tmp_path):
     captures = [json.loads(line) for line in (out / "capture_log.jsonl").read_text().splitlines()]
     assert len(captures) == photos["logged"]
     replanned = [n["note"] for n in mission["replan_notes"] if "re-planned" in n["note"]]
+    assert replanned, mission["replan_notes"]  # an empty list would pass the next line
     assert all(int(re.search(r"with (\d+) in-flight images", n).group(1)) >= 15 for n in replanned), replanned
     for name in ("iterative", "oblique"):
         run = summary["runs"][name]

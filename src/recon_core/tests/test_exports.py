@@ -85,6 +85,11 @@ def test_plan_json_loads_back(exported):
     np.testing.assert_allclose(loaded.positions, views.positions, atol=1e-6)
     np.testing.assert_allclose(loaded.rotations, views.rotations, atol=1e-7)
     data = json.loads(written["plan"].read_text())
+    # The documented layout itself, read without views_io (a swapped quaternion order or an
+    # inverted rotation would round-trip through it): x, y, z, w of camera-to-map.
+    for view, rotation in zip(data["views"], views.rotations, strict=True):
+        x, y, z, w = view["orientation_xyzw"]
+        np.testing.assert_allclose(quat_wxyz_to_matrix([w, x, y, z]), rotation, atol=1e-7)
     assert data["origin"] == list(ORIGIN)
     assert data["home"] == path[0].tolist()
     assert data["planner"] == "oblique" and data["stats"] == {"views": len(views)}
@@ -210,14 +215,25 @@ def test_colmap_model_recovers_the_camera_centres(exported):
         centre = -world_to_cam.T @ tvec
         np.testing.assert_allclose(centre, views.positions[k], atol=1e-5)
         np.testing.assert_allclose(world_to_cam, views.rotations[k].T, atol=1e-8)
-        # A point 10 m along the optical axis is at (0, 0, 10) in COLMAP's camera frame, and a
-        # point to the image's right (+x) projects right of the principal point.
-        ahead = views.positions[k] + 10.0 * views.rotations[k][:, 2]
-        np.testing.assert_allclose(world_to_cam @ ahead + tvec, [0, 0, 10], atol=1e-5)
-        right = ahead + 2.0 * views.rotations[k][:, 0]
-        x_cam = world_to_cam @ right + tvec
-        assert CAMERA.fx * x_cam[0] / x_cam[2] + CAMERA.cx > CAMERA.cx
     assert (directory / "points3D.txt").exists()
+
+
+def test_colmap_pose_of_a_nadir_view_projects_the_ground_where_a_map_would(tmp_path, mesh):
+    """Hand-worked: 50 m over the origin, looking down with the image's top to the North, a
+    ground point 2 m East lies 2 fx / 50 px right of the principal point and one 3 m North
+    3 fy / 50 px above it."""
+    views = ViewSet(np.array([[0.0, 0.0, 50.0]]), gimbal_to_optical(0.0, -90.0)[None], CAMERA)
+    path = np.vstack([[-90.0, -90.0, 1.5], views.positions, [-90.0, -90.0, 1.5]])
+    written = export_plan(tmp_path, views, path, ORIGIN, speed_m_s=7.5, mesh=mesh)
+    (pose,) = [line for line in (written["colmap"] / "images.txt").read_text().splitlines()
+               if line and not line.startswith("#")]
+    values = np.array(pose.split()[1:8], float)
+    world_to_cam, tvec = quat_wxyz_to_matrix(values[:4]), values[4:]
+    for point, pixel in (([2.0, 0.0, 0.0], [CAMERA.cx + 2.0 * CAMERA.fx / 50.0, CAMERA.cy]),
+                         ([0.0, 3.0, 0.0], [CAMERA.cx, CAMERA.cy - 3.0 * CAMERA.fy / 50.0])):
+        x, y, z = world_to_cam @ np.asarray(point) + tvec
+        np.testing.assert_allclose([CAMERA.fx * x / z + CAMERA.cx, CAMERA.fy * y / z + CAMERA.cy],
+                                   pixel, atol=1e-6)
 
 
 
@@ -290,8 +306,10 @@ def test_plan_png(exported):
     assert image.shape[0] > 200 and image.shape[1] > 200
     orange = np.all(np.abs(image - [1.0, 0.498, 0.055]) < 0.08, axis=-1)  # the flight path
     red = np.all(np.abs(image - [0.839, 0.153, 0.157]) < 0.08, axis=-1)   # the photo stations
-    grey = (np.ptp(image, axis=-1) < 0.02) & (image[..., 0] < 0.9) & (image[..., 0] > 0.1)
-    assert orange.sum() > 50 and red.sum() > 10 and grey.sum() > 500
+    # The 25 m roof, the top of the Greys map at alpha 0.8 on white: 0.2 (text and frames
+    # are other greys: the plot without the building has about 200 such pixels, with it 7,000).
+    roof = (np.ptp(image, axis=-1) < 0.02) & (np.abs(image[..., 0] - 0.2) < 0.03)
+    assert orange.sum() > 50 and red.sum() > 10 and roof.sum() > 3000
 
 
 WPML = "{http://www.dji.com/wpmz/1.0.2}"

@@ -8,7 +8,6 @@ from recon_core.geometry.camera import ViewSet
 from recon_core.prediction.features import (
     DISTANCE_SCALE_M,
     FEATURE_NAMES,
-    FEATURE_VERSION,
     point_view_features,
     tangent_frame,
 )
@@ -30,7 +29,6 @@ def test_hand_computed_case_on_a_roof():
     # A view 30 m away, 60 deg from the normal, towards North, looking at the point.
     position = [0.0, 30 * math.sin(math.radians(60)), 30 * math.cos(math.radians(60))]
     f = dict(zip(FEATURE_NAMES, features_of([0, 0, 1], [position])[0], strict=True))
-    assert FEATURE_VERSION == 2 and len(FEATURE_NAMES) == 6
     assert f["tangent_x"] == pytest.approx(0.0, abs=1e-6)         # East component
     assert f["tangent_y"] == pytest.approx(math.sin(math.radians(60)))  # North component
     assert f["normal_cos"] == pytest.approx(0.5)

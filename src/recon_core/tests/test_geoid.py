@@ -1,6 +1,8 @@
 """EGM96 geoid separation against NGA's published EGM96 test points (the values GeographicLib's
 GeoidEval documentation lists for the full spherical-harmonic model)."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -37,4 +39,7 @@ def test_bad_input_and_a_missing_grid_are_clear_errors(geoid, tmp_path):
         geoid.separation(float("nan"), 0.0)
     with pytest.raises(GeoidUnavailable, match="proj-data"):
         find_grid("no_such_geoid.gtx")
-    assert find_grid(geoid.path) == geoid.path   # an explicit path is taken as it is
+    # An explicit path is taken as it is: a copy under a name no search folder holds.
+    copy = tmp_path / "other_name.gtx"
+    copy.write_bytes(Path(geoid.path).read_bytes())
+    assert Path(find_grid(copy)) == copy

@@ -26,7 +26,8 @@ def test_photos_pair_with_their_poses_in_either_order_and_join_the_preflight():
     buffer = InflightImages()
     buffer.add_image(20, image(7), 8, 6, "rgb8")
     buffer.add_pose(10, np.array([1.0, 2.0, 60.0]), NADIR)   # pose first
-    buffer.add_image(10, image(3), 8, 6, "bgr8")
+    bgr = np.zeros((6, 8, 3), np.uint8) + np.array([1, 2, 3], np.uint8)  # blue 1, green 2, red 3
+    buffer.add_image(10, bgr.tobytes(), 8, 6, "bgr8")
     buffer.add_pose(20, np.array([5.0, 2.0, 60.0]), NADIR)   # image first
     buffer.add_pose(30, np.array([9.0, 2.0, 60.0]), NADIR)   # its image never comes
     assert len(buffer) == 2
@@ -34,7 +35,7 @@ def test_photos_pair_with_their_poses_in_either_order_and_join_the_preflight():
     assert count == 2 and len(joined.views) == 4
     # In stamp order, after the pre-flight images, the bgr8 image turned to RGB.
     np.testing.assert_allclose(joined.views.positions[2:, 0], [1.0, 5.0])
-    assert joined.images[2][0, 0].tolist() == [3, 3, 3] and joined.images[3][0, 0, 0] == 7
+    assert joined.images[2][0, 0].tolist() == [3, 2, 1] and joined.images[3][0, 0].tolist() == [7, 7, 7]
 
 
 def test_what_cannot_be_used_is_counted_and_the_buffer_stays_bounded():

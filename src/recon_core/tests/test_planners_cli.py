@@ -55,7 +55,9 @@ def test_plan_with_a_missing_weights_file_names_it_and_writes_nothing(tmp_path):
     done = run_cli("plan", "--proxy", tmp_path / "proxy.ply", "--predictor", "learned",
                    "--weights", missing, "--min-altitude", 5, "--spacing", 6, "--tour-time", 0.2,
                    "--out", tmp_path / "plan")
-    assert done.returncode != 0 and str(missing) in done.stderr, done.stderr
+    # Status 2 and the CLI's one-line error (an uncaught crash would exit 1 with a traceback).
+    assert done.returncode == 2 and "recon plan: error" in done.stderr, done.stderr
+    assert str(missing) in done.stderr, done.stderr
     assert not (tmp_path / "plan").exists()
 
 

@@ -161,5 +161,7 @@ def test_the_ground_continues_beyond_the_scene_edge():
     world = rays @ gimbal_to_optical(90.0, -30.0).T
     distance = image.depth / rays[..., 2]
     hit = position + world * distance[..., None]
-    assert np.allclose(hit[beyond][:, 2], scene.ground_z, atol=1e-3)
+    # The plane beyond continues the ground slab's top, built at z = 0 (not read back from
+    # the scene the renderer used).
+    assert np.allclose(hit[beyond][:, 2], 0.0, atol=1e-3)
     assert (hit[beyond][:, 0] > 99.0).all()

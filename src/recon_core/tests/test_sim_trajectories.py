@@ -2,12 +2,11 @@
 
 import numpy as np
 import pytest
-import trimesh
 
 from recon_core.geometry.camera import CameraModel
 from recon_core.geometry.views_io import save_views
 from recon_core.sim.scenes import generate_scene
-from recon_core.sim.trajectories import TrajectorySpec, make_trajectory
+from recon_core.sim.trajectories import TRAJECTORIES, TrajectorySpec, make_trajectory
 
 CAMERA = CameraModel.from_hfov(400, 300, 70.0)
 
@@ -15,10 +14,6 @@ CAMERA = CameraModel.from_hfov(400, 300, 70.0)
 @pytest.fixture(scope="module")
 def scene():
     return generate_scene("campus", 1, 100.0)
-
-
-def clearance(scene, positions):
-    return trimesh.proximity.ProximityQuery(scene.mesh).on_surface(positions)[1]
 
 
 def test_oblique_grid_has_nadirs_and_obliques_at_the_pitch_and_nadir_grid_only_nadirs(scene):
@@ -55,11 +50,21 @@ def test_perturbed_plan_moves_views_by_the_requested_amount(scene):
 
 @pytest.mark.parametrize("kind", ["oblique", "orbit", "perturbed"])
 def test_every_view_is_safe_against_the_true_scene(scene, kind):
-    views = make_trajectory(scene, CAMERA, TrajectorySpec(kind, kind, altitude=30.0, margin_m=10.0),
-                            min_clearance_m=5.0)
-    assert len(views) > 0
-    assert clearance(scene, views.positions).min() >= 5.0
-    assert (views.positions[:, 2] >= scene.ground_z + 5.0).all()
+    """At 20 m over the campus (roofs up to 19 m) some of the plan's views are too near a
+    building: exactly those go (clearance measured here with libigl, not the checker's
+    trimesh query)."""
+    import igl
+
+    spec = TrajectorySpec(kind, kind, altitude=20.0, margin_m=10.0)
+    planned = TRAJECTORIES[kind](scene, CAMERA, spec)
+    views = make_trajectory(scene, CAMERA, spec, min_clearance_m=5.0)
+    squared, _, _ = igl.point_mesh_squared_distance(planned.positions, scene.mesh.vertices,
+                                                   scene.mesh.faces.astype(np.int64))
+    too_near = (np.sqrt(squared) < 5.0) | (planned.positions[:, 2] < scene.ground_z + 5.0)
+    assert too_near.any() and not too_near.all()  # the filter has something to do
+    kept = {tuple(p) for p in np.round(views.positions, 6)}
+    assert not kept & {tuple(p) for p in np.round(planned.positions[too_near], 6)}
+    assert len(views) == (~too_near).sum()
 
 
 def test_plan_files_and_bad_kinds(scene, tmp_path):

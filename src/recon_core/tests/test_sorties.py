@@ -113,6 +113,13 @@ def test_plan_writes_one_export_per_sortie(tmp_path):
         part = load_views(out / "sorties" / f"{k:02d}" / "plan.json")
         np.testing.assert_allclose(part.positions, whole.positions[sortie["first_view"]:
                                                                    sortie["first_view"] + sortie["views"]])
+        # Its time by hand: up from home (-70, -70, 0), the legs, back above home and down, at
+        # the default 8 m/s, plus 2 s a photo; within the 4-minute battery less 20 %.
+        home = np.array([-70.0, -70.0, 0.0])
+        path = np.vstack([home, [-70.0, -70.0, part.positions[0, 2]], part.positions,
+                          [-70.0, -70.0, part.positions[-1, 2]], home])
+        by_hand = np.linalg.norm(np.diff(path, axis=0), axis=1).sum() / 8.0 + 2.0 * len(part)
+        assert sortie["flight_time_s"] == pytest.approx(by_hand, abs=0.01) and by_hand <= 0.8 * 240.0
         plan_file = out / "sorties" / f"{k:02d}" / "mission.plan"
         items = MissionClient("udpin://127.0.0.1:1").import_qgc_plan(plan_file)
         assert len(items) == mission_item_count(len(part))
