@@ -274,11 +274,17 @@ def test_train_command_and_config_errors(tmp_path):
 
 def test_a_feature_table_is_the_same_whatever_the_order_of_its_entries(trained, tmp_path):
     """The cache key does not see the order of the entries, so the table must not depend on
-    it: each point keeps its own file's labels (and so its level and scene)."""
+    it: each point keeps its own file's labels (and so its level and scene). One file per
+    (scene, trajectory), each at another level: the three levels of one pair share labels
+    here, so files of the same pair could swap unseen."""
     from recon_core.learning.tables import build_table
 
     dataset = trained[0]
-    entries = json.loads((dataset / "manifest.json").read_text())["samples"][:4]
+    pairs = {}
+    for entry in json.loads((dataset / "manifest.json").read_text())["samples"]:
+        pairs.setdefault((entry["scene"], entry["trajectory"]), []).append(entry)
+    entries = [group[k % len(group)] for k, group in enumerate(pairs.values())][:4]
+    assert len({e["scene"] for e in entries}) == 2 and len({e["level"] for e in entries}) >= 2
     first = build_table(dataset, entries, 8, tmp_path)
     cached = build_table(dataset, entries[::-1], 8, tmp_path)  # read from the cache just made
     assert [e["file"] for e in cached.files] == [e["file"] for e in first.files]
