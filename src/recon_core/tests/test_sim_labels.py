@@ -138,3 +138,5 @@ def test_a_few_hundred_roof_points_are_aligned_by_a_translation_not_collapsed():
     # The roof fixes the height: the same cloud 0.3 m higher lands in the same place.
     raised = align_to_truth(cloud + [0.0, 0.0, 0.3], scene.mesh).apply(cloud + [0.0, 0.0, 0.3])
     assert np.abs(raised - aligned)[:, 2].max() < 0.01
+    too_few = align_to_truth(cloud[:40], scene.mesh)  # under 50 points nothing is fitted
+    assert too_few.model == "none" and np.array_equal(too_few.apply(cloud[:40]), cloud[:40])

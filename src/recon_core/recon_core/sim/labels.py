@@ -154,9 +154,9 @@ class Alignment:
     points_used: int
     iterations: int
     model: str = "similarity"
-    """What was fitted: "similarity" (7 dof), or "translation" (3 dof) where the similarity
-    ran off (a cloud whose shape fixes neither its scale nor its rotation, e.g. a few hundred
-    points on one roof)."""
+    """What was fitted: "similarity" (7 dof), "translation" (3 dof) where the similarity ran
+    off (a cloud whose shape fixes neither its scale nor its rotation, e.g. a few hundred
+    points on one roof), or "none" (too few points)."""
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         return self.scale * np.asarray(points, float) @ self.rotation.T + self.translation
@@ -191,7 +191,7 @@ ALIGN_MAX_ROTATION_DEG = 5.0
 
 def _identity_alignment(points_used: int) -> Alignment:
     return Alignment(1.0, np.eye(3), np.zeros(3), np.zeros(3), 0.0, float("nan"), float("nan"),
-                     points_used, 0)
+                     points_used, 0, "none")
 
 
 def align_to_truth(points: np.ndarray, true_mesh: trimesh.Trimesh, max_iterations: int = 30,
