@@ -23,7 +23,10 @@ def test_quality_on_shifted_cloud():
     assert 0.45 < q.recall < 0.6
     assert q.accuracy[90] == pytest.approx(0.02, abs=0.005)
     assert q.completeness[95] > 0.05
-    assert q.f_score == pytest.approx(2 * q.precision * q.recall / (q.precision + q.recall))
+    # Worked by hand: all of the cloud is right and about half the truth is found (another
+    # truth point lies within 5 cm of a reconstructed one with a chance of ~0.3 %), so
+    # F = 2 x 1 x 0.5 / 1.5 = 0.667.
+    assert q.f_score == pytest.approx(2.0 / 3.0, abs=0.01)
 
 
 def test_percentiles_beyond_the_search_radius_are_infinite_not_nan():
