@@ -236,7 +236,6 @@ def test_colmap_pose_of_a_nadir_view_projects_the_ground_where_a_map_would(tmp_p
                                    pixel, atol=1e-6)
 
 
-
 def test_colmap_model_reads_back_through_pycolmap_in_both_formats(exported, tmp_path):
     import shutil
 
