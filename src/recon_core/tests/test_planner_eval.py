@@ -42,6 +42,29 @@ def test_views_and_legs_the_true_scene_blocks_are_counted():
     assert planner_eval._unsafe(checker, detour, np.array([-30.0, 30, 0]), constraints)[1] == 0
 
 
+def test_the_climb_is_checked_from_the_true_ground_under_home():
+    """The planner's home sits on the proxy's flat ground (z 0); the true ground is a slab
+    whose top is 3 m higher. The vehicle takes off from that top, so its climb, checked from
+    5.5 m above it, is safe; checked from 5.5 m above the proxy's ground it would pass 2.5 m
+    over the true ground. A home against a wall of the true scene still makes the climb
+    unsafe."""
+    ground = trimesh.creation.box((200, 200, 1)).apply_translation([0, 0, 2.5])
+    wall = trimesh.creation.box((10, 10, 20)).apply_translation([0, 0, 13])
+    true_scene = trimesh.util.concatenate([ground, wall])
+    positions = np.array([[-30.0, 0, 20], [30.0, 0, 20]])
+    views = ViewSet(positions, np.stack([gimbal_to_optical(0.0, -45.0)] * 2),
+                    CameraModel.from_hfov(320, 240, 70.0))
+    constraints = FlightConstraints(-np.inf, np.inf, 5.0)
+    checker = SafetyChecker(true_scene)
+    # Home -> view 0 -> view 1 passes north of the wall (y 30); only the return runs past it.
+    detour = ViewSet(np.array([[-30.0, 30, 20], [30.0, 30, 20]]), views.rotations, views.camera)
+    unsafe_views, unsafe_legs = planner_eval._unsafe(checker, detour, np.array([-30.0, 60, 0]),
+                                                     constraints)
+    assert unsafe_views.tolist() == [False, False] and unsafe_legs == 0
+    # Home 2 m from the wall's west face (x -5): the climb beside it is unsafe.
+    assert planner_eval._unsafe(checker, views, np.array([-7.0, 0, 0]), constraints)[1] >= 1
+
+
 def test_the_flown_tour_leaves_out_the_unsafe_views():
     """Three views at 10 m in a square's corners, home on the ground in the fourth: without
     the middle view the tour cuts the corner, and one photo stop fewer is counted. The climb

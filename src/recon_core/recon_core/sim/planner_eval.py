@@ -172,13 +172,26 @@ def _unsafe(checker: SafetyChecker, views: ViewSet, home: np.ndarray,
     them it makes unsafe (the bridge's `planning.constraints.flight_path` through the views
     left: the climb from the clearance above home, the tour, the return, so that the take-off
     from the ground is not counted as a leg into it). Leaving a view out joins its neighbours
-    by a new leg, which is the one flown and so the one counted."""
+    by a new leg, which is the one flown and so the one counted. The vehicle takes off from
+    the true ground under ``home`` (the planner put it on the proxy's ground, which can lie
+    metres off: the Box proxy's ground is flat, the Den Haag block's is not), so the climb
+    is checked from there."""
     view_ok = checker.viewpoints_ok(views.positions, constraints, margin=0.0)
     if not view_ok.any():
         return ~view_ok, 0
-    path = flight_path(views.positions[view_ok], home, constraints.min_distance_to_proxy)
+    take_off = np.asarray(home, float).copy()
+    take_off[2] = checker.terrain.height(take_off[:2])[0]
+    path = flight_path(views.positions[view_ok], take_off, constraints.min_distance_to_proxy)
     legs_ok = checker.legs_ok(path[:-1], path[1:], constraints, margin=0.0)
     return ~view_ok, int((~legs_ok).sum())
+
+
+def _true_constraints(config: PlannerEvalConfig, request: PlanRequest) -> FlightConstraints:
+    """What the true scene is checked against: the plan's constraints with the true clearance
+    (``config.true_clearance_m``) and no altitude band (the band is the planner's rule, not a
+    collision)."""
+    return dataclasses.replace(request.constraints, min_distance_to_proxy=config.true_clearance_m,
+                               min_altitude=-np.inf, max_altitude=np.inf)
 
 
 def flown_tour(positions: np.ndarray, home: np.ndarray, unsafe_views: np.ndarray, speed_m_s: float,
@@ -193,18 +206,23 @@ def flown_tour(positions: np.ndarray, home: np.ndarray, unsafe_views: np.ndarray
 
 
 def _with_flown_tour(stats: dict, directory: Path, config: PlannerEvalConfig, planner: str,
-                     predictor: str) -> dict:
-    """``stats`` with the flown tour's flight_time_s and path_length_m recomputed from the
-    views flown (views.json, in flying order) and home, so that a resumed table does not mix
-    definitions: runs recorded before the flown tour was (theirs are the planned tour's, kept
-    as planned_*), or before it included the climb from the ground and the descent to it."""
+                     predictor: str, checker: SafetyChecker) -> dict:
+    """``stats`` with the flown tour's flight_time_s, path_length_m and unsafe_legs
+    recomputed from the views flown (views.json, in flying order), home and the true scene
+    (``checker``), so that a resumed table does not mix definitions: runs recorded before the
+    flown tour was (theirs are the planned tour's, kept as planned_*), before it included the
+    climb from the ground and the descent to it, or before the climb was checked from the
+    true ground."""
     flown = load_views(directory / "views.json")
     request = plan_request(config, planner, predictor)
     length, flight_time = flown_tour(flown.positions, stats["home"], np.zeros(len(flown), bool),
                                      request.constraints.speed, request.photo_time_s)
+    _, unsafe_legs = _unsafe(checker, flown, np.asarray(stats["home"], float),
+                             _true_constraints(config, request))
     planned = {"planned_flight_time_s": stats.get("planned_flight_time_s", stats["flight_time_s"]),
                "planned_path_length_m": stats.get("planned_path_length_m", stats["path_length_m"])}
-    return {**stats, **planned, "flight_time_s": flight_time, "path_length_m": length}
+    return {**stats, **planned, "flight_time_s": flight_time, "path_length_m": length,
+            "unsafe_legs": unsafe_legs}
 
 
 def _percentiles(distances: np.ndarray) -> dict[str, float | None]:
@@ -274,18 +292,17 @@ def run_one(out: Path, config: PlannerEvalConfig, scene, proxy: trimesh.Trimesh,
     result_path = directory / "result.json"
     if result_path.exists():
         return _with_flown_tour(json.loads(result_path.read_text()), directory, config, planner,
-                                predictor)
+                                predictor, SafetyChecker(scene.mesh))
+    checker = None  # the true scene's, built once there is a plan to check
     if not (directory / "views.json").exists():
         try:
             plan, request = _plan(config, proxy, planner, predictor, preflight)
         except PlanningError as error:
             log.warning("%s: %s: %s", name, error.code.name, error.message)
             return failed_run(planner, predictor, error.code.name, error.message)
-        true_constraints = dataclasses.replace(request.constraints,
-                                               min_distance_to_proxy=config.true_clearance_m,
-                                               min_altitude=-np.inf, max_altitude=np.inf)
-        unsafe_views, unsafe_legs = _unsafe(SafetyChecker(scene.mesh), plan.views, plan.path[0],
-                                            true_constraints)
+        checker = SafetyChecker(scene.mesh)
+        unsafe_views, unsafe_legs = _unsafe(checker, plan.views, plan.path[0],
+                                            _true_constraints(config, request))
         flown = plan.views.subset(np.nonzero(~unsafe_views)[0])
         if len(flown) == 0:
             message = (f"every one of the {len(plan.views)} planned views is unsafe against the true "
@@ -310,7 +327,7 @@ def run_one(out: Path, config: PlannerEvalConfig, scene, proxy: trimesh.Trimesh,
         save_views(partial_views, flown, kind="true", planner=planner, predictor=predictor)
         partial_views.replace(directory / "views.json")
     plan_stats = _with_flown_tour(json.loads((directory / "plan.json").read_text()), directory,
-                                  config, planner, predictor)
+                                  config, planner, predictor, checker or SafetyChecker(scene.mesh))
     score = score_flight(directory, scene, truth_samples, config.sim, config.threshold)
     result = {"planner": planner, "predictor": predictor, "images": score.pop("images"),
               "registered_images": score.pop("registered_images"), **plan_stats, **score}
