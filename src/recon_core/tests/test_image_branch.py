@@ -119,6 +119,28 @@ def test_tokens_are_the_sampled_features_their_consistency_and_the_pose(prefligh
     flat = ib.preflight_tokens(constant, views, samples.positions, samples.normals, visibility, 4)
     np.testing.assert_allclose(flat.tokens[:, 32], 1.0, atol=1e-5)
     np.testing.assert_allclose(flat.tokens[:, 33], 0.0, atol=1e-5)
+    # The feature columns are sampled in the right image at the right pixel: maps whose
+    # channels hold each cell centre's pixel (u, v) and the image's index return, for every
+    # token, the image it names and the point's pinhole projection into it, worked here.
+    count, h, w = len(views), maps.shape[2], maps.shape[3]
+    coordinates = np.zeros((count, 32, h, w), np.float32)
+    coordinates[:, 0] = (np.arange(w) + 0.5) * CAMERA.width / w
+    coordinates[:, 1] = ((np.arange(h) + 0.5) * CAMERA.height / h)[:, None]
+    coordinates[:, 2] = np.arange(count)[:, None, None]
+    located = ib.preflight_tokens(torch.from_numpy(coordinates), views, samples.positions,
+                                  samples.normals, visibility, 100)
+    pair_points = np.repeat(np.arange(len(samples)), np.diff(located.indptr))
+    pair_views = np.concatenate([visibility.views_of(p) for p in range(len(samples))])
+    camera = np.einsum("pji,pj->pi", views.rotations[pair_views],
+                       samples.positions[pair_points] - views.positions[pair_views])
+    u = CAMERA.fx * camera[:, 0] / camera[:, 2] + CAMERA.cx
+    v = CAMERA.fy * camera[:, 1] / camera[:, 2] + CAMERA.cy
+    # Bilinear sampling of a linear map is exact away from the outer half-cell.
+    inner = (u > 4) & (u < CAMERA.width - 4) & (v > 4) & (v < CAMERA.height - 4)
+    assert inner.mean() > 0.8
+    np.testing.assert_allclose(located.tokens[:, 2], pair_views, atol=1e-4)
+    np.testing.assert_allclose(located.tokens[inner, 0], u[inner], atol=1e-3)
+    np.testing.assert_allclose(located.tokens[inner, 1], v[inner], atol=1e-3)
 
 
 def _random_branch(seed: int) -> ib.ImageBranch:

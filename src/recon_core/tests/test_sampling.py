@@ -26,9 +26,14 @@ def test_reproducible_by_seed_and_normals_on_faces():
     c = sample_surface(box, 1.0, seed=4)
     np.testing.assert_array_equal(a.positions, b.positions)
     assert not np.array_equal(a.positions, c.positions) or len(a) != len(c)
-    np.testing.assert_allclose(np.linalg.norm(a.normals, axis=1), 1.0)
-    np.testing.assert_allclose(a.normals, box.face_normals[a.face_index])
-    # Each point lies on a box face: one coordinate at +-5 along its normal.
+    # Each point lies on a box face, so one coordinate is +-5 (the others inside, away from
+    # the edges): its normal is that axis, outwards, worked from the position alone.
+    away_from_edges = (np.sort(np.abs(a.positions), axis=1)[:, 1] < 4.9)
+    axis = np.argmax(np.abs(a.positions), axis=1)
+    expected = np.zeros_like(a.positions)
+    expected[np.arange(len(a)), axis] = np.sign(a.positions[np.arange(len(a)), axis])
+    assert away_from_edges.sum() > 0.9 * len(a)
+    np.testing.assert_allclose(a.normals[away_from_edges], expected[away_from_edges], atol=1e-12)
     np.testing.assert_allclose(np.einsum("ij,ij->i", a.positions, a.normals), 5.0, atol=1e-9)
 
 
