@@ -92,7 +92,9 @@ def graph(ros_context, tmp_path_factory):
         mavlink_endpoint=f"udpin://127.0.0.1:{port}", autostart=False,
         connect_timeout_s=CONNECT_TIMEOUT_S, link_retries=1, retry_backoff_s=0.5,
         export_dir=str(out / "mission"), speed=10.0, mission_timeout_s=240.0, home=home.tolist(),
-        replan_time_limit_s=3.0)
+        replan_time_limit_s=3.0,
+        # several ~/pose samples on each leg, for the heading check of the flight test
+        telemetry_rate_hz=10.0)
     params_file = out / "graph.yaml"
     params_file.write_text(yaml.safe_dump(params, sort_keys=False))
 
@@ -339,6 +341,24 @@ def test_plan_predict_and_fly_every_photo_position(graph, planned):
     errors = np.linalg.norm(taken - views.positions, axis=1)
     assert errors.max() < PHOTO_TOLERANCE_M, f"photo {errors.argmax()} is {errors.max():.2f} m off"
     heading, pitch = optical_to_gimbal(views.rotations)
+    # The nose points along the heading of the viewpoint it flies to (the waypoint's yaw, set
+    # as the leg starts). A pose message and its attitude are one sample, so each is matched
+    # to a leg by where the vehicle was, not by when it arrived (on a loaded machine
+    # telemetry trails by seconds): on a leg's inside, more than 1 m from either end, its
+    # heading is the leg's end's. That catches an offset yaw; not a mirrored one (ENU/NED),
+    # as the legs between this grid's stations all head North (its views at one station,
+    # heading 0, 90, 180 and 270, are too short-lived for the 10 Hz telemetry to order them).
+    where = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z] for m in poses])
+    checked = 0
+    for leg, (start, end) in enumerate(zip(views.positions[:-1], views.positions[1:])):
+        length = np.linalg.norm(end - start)
+        along = (where - start) @ (end - start) / max(length, 1e-9)
+        across = np.linalg.norm(where - start - along[:, None] * (end - start) / max(length, 1e-9), axis=1)
+        inside = (across < 0.5) & (along > 1.0) & (along < length - 1.0)
+        off = np.abs((headings[inside] - heading[leg + 1] + 180.0) % 360.0 - 180.0)
+        assert np.all(off < 0.5), f"leg to viewpoint {leg + 1}: ~/pose heading {off.max():.1f} deg off"
+        checked += int(inside.sum())
+    assert checked >= 5, f"only {checked} ~/pose messages on the legs between viewpoints"
     for photo, want_heading, want_pitch in zip(photos, heading, pitch, strict=True):
         assert photo["gimbal_pitch_deg"] == pytest.approx(want_pitch, abs=0.01)
         assert abs((photo["gimbal_yaw_deg"] - want_heading + 180) % 360 - 180) < 0.01
