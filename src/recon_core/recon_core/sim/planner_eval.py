@@ -455,7 +455,8 @@ def report_markdown(report: dict) -> str:
              "",
              f"Threshold {report['threshold_m']:.3f} m. Accuracy / completeness: distance (cm) "
              "within which 70/80/90/95 % of the points lie; '-' = beyond the 1 m search.",
-             "Unsafe: planned views and tour legs the true scene puts closer than the clearance. "
+             "Unsafe: planned views and tour legs the true scene puts closer than the clearance "
+             "(the take-off climb checked from the true ground under home). "
              "Unsafe views are not flown; the views at an unsafe leg's ends are. Images and "
              "flight time: the tour as flown, less the unsafe views.",
              "",
