@@ -3,6 +3,7 @@ share, planner parameters, and safe tours, on tiny synthetic scenes."""
 
 import dataclasses
 import math
+import time
 
 import numpy as np
 import pytest
@@ -235,6 +236,26 @@ def test_iterative_meets_the_image_budget_within_its_time_limit(small, monkeypat
     to_budget = [budget for max_views, budget in calls if max_views]
     assert to_budget, "no iteration went over the image budget: the test does not test it"
     assert all(budget is not None and budget.deadline < float("inf") for budget in to_budget)
+
+
+def test_the_time_limit_bounds_the_whole_plan_tour_and_final_scoring_included(small):
+    """time_limit_s counts from the request and the search stops in time to leave the tour
+    (here a 2 s solve) and the final scoring inside it. With the limit on the search alone,
+    the 300 m goal plan took 610 s for 600 s (README, "Benchmarks"), and this plan would take
+    the limit plus the tour's 2 s. The search here would run far past the limit on its own:
+    its target keeps growing for 10,000 iterations."""
+    limit = 4.0
+    request = PlanRequest(camera=CAMERA, planner="iterative", predictor="smith",
+                          constraints=FlightConstraints(min_altitude=5.0, max_altitude=80.0,
+                                                        max_images=25),
+                          parameters={**FAST["iterative"], "max_iterations": 10_000,
+                                      "time_limit_s": limit},
+                          home=np.array([50.0, -50.0, 1.0]), tour=TourConfig(time_limit_s=2.0))
+    started = time.perf_counter()
+    result = plan_acquisition(small, request, Progress())
+    seconds = time.perf_counter() - started
+    assert limit - 1.0 < seconds < limit + 1.0, seconds  # stopped by the limit, and within it
+    assert 0 < len(result.views) <= 25
 
 
 @pytest.mark.parametrize("planner", ["smith2018", "zhou2020", "iterative"])

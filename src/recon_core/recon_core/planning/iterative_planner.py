@@ -65,7 +65,6 @@ from recon_core.geometry.frames import look_at
 from recon_core.planning.evaluation import IncrementalEvaluator, Pose
 from recon_core.planning.optimise import (
     AdjustSettings,
-    Budget,
     adjust_views,
     eliminate_redundant,
     pose_from,
@@ -77,6 +76,7 @@ from recon_core.planning.pipeline import (
     Progress,
     poses_of,
     register_planner,
+    search_budget,
 )
 from recon_core.planning.smith_planner import nadir_lawn_mower, safe_height
 from recon_core.planning.zhou_planner import flyable_aims
@@ -119,7 +119,9 @@ class IterativeConfig:
     the best pose on every point it affects before applying it; false scores all affected
     points. With the learned predictor, scoring all made the adjustment 85 % of a plan's time."""
     time_limit_s: float = 0.0
-    """Wall-clock limit (s); no new iteration starts after it. 0 = none."""
+    """Wall-clock limit of the whole plan (s), from the request to the scored tour: the search
+    stops in time to leave the tour and the final scoring inside it (planning.pipeline.
+    search_budget). 0 = none."""
     work_limit_points: int = 0
     """Work limit of the search: points the predictor scores after the start's views (a
     point counts once each time it is scored); no new step starts after it. 0 = none. Unlike
@@ -268,7 +270,7 @@ def plan_iterative(context: PlanningContext, request: PlanRequest, config: Itera
     neighbour_index = neighbour_index.reshape(len(evaluator.points), -1)
     settings = AdjustSettings(config.adjust_step_m, config.adjust_step_deg,
                               config.adjust_evaluations, target, min_gain=0.01)
-    started = time.monotonic()
+    scoring_started = time.monotonic()
     flown = len(evaluator.add(poses_of(request.flown)))  # slots 0 .. flown-1, never edited
 
     def movable(slots) -> list[int]:
@@ -285,9 +287,10 @@ def plan_iterative(context: PlanningContext, request: PlanRequest, config: Itera
                                 context.safety, constraints, fill_budget=True)
         evaluator.add([pose_from(position, 0.0, -90.0) for position in grid.positions])
         progress.report_values(1, evaluator)
-    # the time counts from the start; the work from here, as smith2018's and zhou2020's
+    # the time counts from the request; the work from here, as smith2018's and zhou2020's
     # count from their start's views
-    budget = Budget.starting_now(config.time_limit_s, evaluator, config.work_limit_points, started)
+    budget = search_budget(config.time_limit_s, config.work_limit_points, evaluator, request,
+                           progress, time.monotonic() - scoring_started, len(evaluator))
     first = progress.last_iteration + 1
     for iteration in range(first, first + config.max_iterations):
         progress.check_canceled()

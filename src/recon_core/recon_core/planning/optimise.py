@@ -59,11 +59,13 @@ class Budget:
 
     @classmethod
     def starting_now(cls, time_limit_s: float, evaluator: IncrementalEvaluator,
-                     work_limit_points: int, started: float | None = None) -> Budget:
-        """``time_limit_s`` from ``started`` (time.monotonic(); default now) and
-        ``work_limit_points`` more scored points from now (0 = no limit)."""
+                     work_limit_points: int, started: float | None = None,
+                     reserve_s: float = 0.0) -> Budget:
+        """``time_limit_s`` from ``started`` (time.monotonic(); default now), less
+        ``reserve_s`` kept for what follows the search, and ``work_limit_points`` more scored
+        points from now (0 = no limit)."""
         started = time.monotonic() if started is None else started
-        deadline = started + time_limit_s if time_limit_s else float("inf")
+        deadline = started + time_limit_s - reserve_s if time_limit_s else float("inf")
         limit = evaluator.points_predicted + work_limit_points if work_limit_points else 0
         return cls(deadline, evaluator, limit)
 

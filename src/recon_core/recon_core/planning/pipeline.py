@@ -31,7 +31,7 @@ from recon_core.planning.constraints import (
 )
 from recon_core.planning.evaluation import IncrementalEvaluator, Pose
 from recon_core.planning.oblique import ObliqueGridConfig
-from recon_core.planning.optimise import eliminate_redundant, target_for
+from recon_core.planning.optimise import Budget, eliminate_redundant, target_for
 from recon_core.planning.parameters import build_config
 from recon_core.planning.tour import TourConfig, order_viewpoints, tour_length
 from recon_core.prediction.predictors import (
@@ -194,6 +194,9 @@ class Progress:
         self.last_iteration = 0
         self._evaluator: IncrementalEvaluator | None = None
         self._reported_at = -np.inf
+        self.started: float | None = None
+        """time.monotonic() when plan_acquisition took the request: the planners' time
+        limits count from it."""
 
     @property
     def points_scored(self) -> int:
@@ -255,6 +258,21 @@ def register_planner(name: str, description: str, config_type: type = ObliqueGri
         PLANNERS[name] = PlannerEntry(name, description, fn, config_type, fits_budget, replans)
         return fn
     return decorate
+
+
+def search_budget(time_limit_s: float, work_limit_points: int, evaluator: IncrementalEvaluator,
+                  request: PlanRequest, progress: Progress, start_scoring_s: float,
+                  start_views: int) -> Budget:
+    """The search's Budget. ``time_limit_s`` bounds the whole plan from the request
+    (``progress.started``; now when a planner runs alone), so the search stops early enough
+    to leave what follows it inside the limit: the tour (its solver's time limit) and the
+    final scoring of the plan, timed per view as the start's scoring (``start_scoring_s`` for
+    ``start_views`` views) for as many views as the image budget (the start's count without
+    one). The work limit counts from now."""
+    final_views = request.constraints.max_images or start_views
+    per_view_s = start_scoring_s / start_views if start_views else 0.0
+    reserve = request.tour.time_limit_s + per_view_s * final_views
+    return Budget.starting_now(time_limit_s, evaluator, work_limit_points, progress.started, reserve)
 
 
 def poses_of(views: ViewSet | None) -> list[Pose]:
@@ -578,6 +596,7 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
     """Run the requested planner and make its proposal flyable."""
     started = time.perf_counter()
     progress = progress or Progress()
+    progress.started = time.monotonic()
     config = validate_request(request)
     if len(context.mesh.faces) == 0:
         raise PlanningError(PlanningErrorCode.NO_PROXY, "the proxy is empty (no faces)")

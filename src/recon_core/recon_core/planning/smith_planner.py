@@ -5,6 +5,7 @@ reconstructability of the points it affects rises. Guided by any registered pred
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -12,8 +13,14 @@ import numpy as np
 from recon_core.geometry.camera import CameraModel, ViewSet
 from recon_core.planning.constraints import FlightConstraints, SafetyChecker
 from recon_core.planning.oblique import ObliqueGridConfig, grid_stations
-from recon_core.planning.optimise import AdjustSettings, Budget, adjust_views, pose_from, target_for
-from recon_core.planning.pipeline import PlanningContext, PlanRequest, Progress, register_planner
+from recon_core.planning.optimise import AdjustSettings, adjust_views, pose_from, target_for
+from recon_core.planning.pipeline import (
+    PlanningContext,
+    PlanRequest,
+    Progress,
+    register_planner,
+    search_budget,
+)
 
 
 @dataclass
@@ -48,7 +55,9 @@ class Smith2018Config:
     min_gain: float = 0.01
     """Smallest rise of the objective that counts as an improvement."""
     time_limit_s: float = 0.0
-    """Wall-clock limit of the search (s); 0 = none."""
+    """Wall-clock limit of the whole plan (s), from the request to the scored tour: the search
+    stops in time to leave the tour and the final scoring inside it (planning.pipeline.
+    search_budget). 0 = none."""
     work_limit_points: int = 0
     """Work limit of the search: points the predictor scores after the start's views (a
     point counts once each time it is scored); no new step starts after it. 0 = none. Unlike
@@ -117,12 +126,15 @@ def plan_smith2018(context: PlanningContext, request: PlanRequest, config: Smith
     if len(initial) == 0:
         return initial
     evaluator = context.evaluator(request.predictor, request.camera, progress.check_canceled)
+    scoring_started = time.monotonic()
     slots = evaluator.add([pose_from(p, 0.0, -90.0) for p in initial.positions])
+    scoring_s = time.monotonic() - scoring_started
     progress.report_values(1, evaluator)
     settings = AdjustSettings(config.step_m, config.step_deg, config.evaluations_per_view,
                               target_for(request.predictor, config.target), config.min_gain,
                               config.sample_points)
-    budget = Budget.starting_now(config.time_limit_s, evaluator, config.work_limit_points)
+    budget = search_budget(config.time_limit_s, config.work_limit_points, evaluator, request,
+                           progress, scoring_s, len(slots))
     adjust_views(evaluator, slots, settings, context.safety, constraints,
                  progress.check_canceled, config.max_sweeps, budget,
                  on_sweep=lambda sweep: progress.report_values(1 + sweep, evaluator),

@@ -5,6 +5,7 @@ affected point stays above the threshold. Guided by any registered predictor."""
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,8 +14,14 @@ from recon_core.geometry.camera import ViewSet
 from recon_core.geometry.frames import look_at
 from recon_core.planning.constraints import FlightConstraints
 from recon_core.planning.evaluation import Pose
-from recon_core.planning.optimise import Budget, eliminate_redundant, target_for
-from recon_core.planning.pipeline import PlanningContext, PlanRequest, Progress, register_planner
+from recon_core.planning.optimise import eliminate_redundant, target_for
+from recon_core.planning.pipeline import (
+    PlanningContext,
+    PlanRequest,
+    Progress,
+    register_planner,
+    search_budget,
+)
 
 MAX_PUSH_STEPS = 100
 """Most steps a view is pushed out along its normal (the default 30 m / 5 m is 6)."""
@@ -36,7 +43,10 @@ class Zhou2020Config:
     target: float = 0.0
     """Threshold every point must keep when a view is removed; 0 = the predictor's default."""
     time_limit_s: float = 0.0
-    """Wall-clock limit of the elimination (s); 0 = none (the image budget is still met)."""
+    """Wall-clock limit of the whole plan (s), from the request to the scored tour, dense start
+    included: the elimination stops in time to leave the tour and the final scoring inside it
+    (planning.pipeline.search_budget). 0 = none. The image budget is still met: a plan
+    stopped over it is cut to it afterwards, outside the limit."""
     work_limit_points: int = 0
     """Work limit of the elimination: points the predictor scores after the dense start (a
     point counts once each time it is scored); no new step starts after it (the image budget
@@ -111,9 +121,11 @@ def plan_zhou2020(context: PlanningContext, request: PlanRequest, config: Zhou20
     poses = normal_views(context, thin_points(context.samples.positions, config.init_spacing),
                          config, constraints, progress.check_canceled)
     progress.check_canceled()
+    scoring_started = time.monotonic()
     evaluator.add(poses)
     progress.report_values(1, evaluator)
-    budget = Budget.starting_now(config.time_limit_s, evaluator, config.work_limit_points)
+    budget = search_budget(config.time_limit_s, config.work_limit_points, evaluator, request,
+                           progress, time.monotonic() - scoring_started, len(poses))
     # Iteration 1 is the dense start, 2 the elimination (reported as it goes).
     eliminate_redundant(evaluator, target_for(request.predictor, config.target),
                         constraints.max_images, progress.check_canceled, budget,
