@@ -45,8 +45,9 @@ class Zhou2020Config:
     time_limit_s: float = 0.0
     """Wall-clock limit of the whole plan (s), from the request to the scored tour, dense start
     included: the elimination stops in time to leave the tour and the final scoring inside it
-    (planning.pipeline.search_budget). 0 = none. The image budget is still met: a plan
-    stopped over it is cut to it afterwards, outside the limit."""
+    (planning.pipeline.search_budget). 0 = none. The dense start is one step, so a limit
+    shorter than it is overrun by it; after the limit the views over the image budget go in
+    one step (planning.optimise.eliminate_redundant)."""
     work_limit_points: int = 0
     """Work limit of the elimination: points the predictor scores after the dense start (a
     point counts once each time it is scored); no new step starts after it (the image budget
