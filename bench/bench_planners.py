@@ -86,7 +86,7 @@ def plan_once(context: PlanningContext, planner: str, predictor: str, block: flo
     started = time.perf_counter()
     result = plan_acquisition(context, request, progress)
     seconds = time.perf_counter() - started
-    return {"seconds": seconds, "views": len(result.views),
+    return {"seconds": seconds, "stage_seconds": result.stage_seconds, "views": len(result.views),
             "last_reported_iteration": progress.last_iteration,
             "stopped_by_limit": planner != "oblique" and seconds >= limit,
             "mean": result.mean_reconstructability, "p10": result.p10_reconstructability,

@@ -47,8 +47,8 @@
     # reports link_lost_s, and monitoring resumes when the link returns. Longer: LINK_LOST.
     link_loss_timeout_s: 60.0
     # In-flight re-planning (a goal's replan_every): the ReplanMission server asked for the rest
-    # of the mission, the search time it is given (s; the vehicle holds meanwhile), and how long
-    # an answer is waited for before the old mission is resumed (s).
+    # of the mission, the time it is given (s, its tour included; the vehicle holds
+    # meanwhile), and how long an answer is waited for before the old mission is resumed (s).
     replan_action: /view_planner/replan
     replan_time_limit_s: 20.0
     replan_timeout_s: 120.0

@@ -165,8 +165,9 @@ class MissionBridgeNode(LifecycleNode):
         self.autostart = p("autostart", False, "configure and activate on start-up").value
         replan_action = p("replan_action", "/view_planner/replan", "ReplanMission server asked "
                           "for the rest of a mission in flight (goal.replan_every)").value
-        self.replan_time_limit_s = p("replan_time_limit_s", 20.0, "search time a re-plan is "
-                                     "given (s; the vehicle holds meanwhile)", low=0.5, high=600.0).value
+        self.replan_time_limit_s = p("replan_time_limit_s", 20.0, "time a re-plan is given "
+                                     "(s, its tour included; the vehicle holds meanwhile)",
+                                     low=0.5, high=600.0).value
         self.replan_timeout_s = p("replan_timeout_s", 120.0, "a re-plan not answered by then is "
                                   "abandoned and the old mission resumed (s)", low=1.0, high=3600.0).value
         self.add_on_set_parameters_callback(self._on_set_parameters)

@@ -180,7 +180,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
              "views": len(result.views), "proposed": result.proposed,
              "dropped_unsafe": result.dropped_unsafe, "climb_views": result.climb_views,
              "path_length_m": result.path_length_m, "flight_time_s": result.flight_time_s,
-             "planning_time_s": result.planning_time_s, "points_scored": result.points_scored,
+             "planning_time_s": result.planning_time_s, "stage_seconds": result.stage_seconds,
+             "points_scored": result.points_scored,
              "mean_reconstructability": result.mean_reconstructability,
              "p10_reconstructability": result.p10_reconstructability,
              "covered_fraction": result.covered_fraction}

@@ -256,6 +256,9 @@ def test_the_time_limit_bounds_the_whole_plan_tour_and_final_scoring_included(sm
     seconds = time.perf_counter() - started
     assert limit - 1.0 < seconds < limit + 1.0, seconds  # stopped by the limit, and within it
     assert 0 < len(result.views) <= 25
+    stages = result.stage_seconds  # where the time went
+    assert stages["tour"] >= 2.0 and stages["planner"] < limit - 2.0 and stages["scoring"] > 0
+    assert sum(stages.values()) <= result.planning_time_s <= seconds
 
 
 @pytest.mark.parametrize("planner", ["smith2018", "zhou2020", "iterative"])

@@ -6,7 +6,8 @@
     sample_spacing: 2.0
     sample_seed: 0
     # Planner parameters by planner, a YAML mapping; a goal's parameters_yaml overrides them.
-    # Names and meanings: `recon plan --help`.
+    # Names and meanings: `recon plan --help`. A time_limit_s bounds the whole plan, its tour
+    # included.
     planner_parameters: |
       smith2018: {max_sweeps: 3}
       zhou2020: {init_spacing: 6.0}
@@ -60,8 +61,8 @@
     # one to <work_dir>/preflight); "" = none, and such goals are refused with PREDICTOR_FAILED.
     image_weights: ""
     preflight_dir: ""
-    # In-flight re-planning (~/replan, ReplanMission): the search time a re-plan gets when the
-    # goal gives none (s; the vehicle holds meanwhile), and the in-flight photos that join the
+    # In-flight re-planning (~/replan, ReplanMission): the time a re-plan gets when the goal
+    # gives none (s, its tour included; the vehicle holds meanwhile), and the in-flight photos that join the
     # pre-flight images of learned_images: <prefix>/image_raw and <prefix>/pose with the same
     # stamp ("" = none), at most max_inflight_images held (the oldest go first).
     replan_time_limit_s: 20.0

@@ -110,7 +110,7 @@ PARAMETER_DESCRIPTIONS = {
     "planner_parameters": "planner parameters by planner, a YAML mapping",
     "preflight_dir": "pre-flight folder (recorded.json + images/) for learned_images; empty = none",
     "proxy_wait_s": "how long a goal waits for a first proxy, or one being prepared (s)",
-    "replan_time_limit_s": "search time of a re-plan in flight when the goal gives none (s)",
+    "replan_time_limit_s": "time a re-plan in flight gets when the goal gives none (s, its tour included)",
     "sample_seed": "seed of the sample points",
     "sample_spacing": "spacing of the proxy sample points (m)",
     "side_overlap": "default side overlap (0..1)",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import threading
@@ -260,6 +261,22 @@ def register_planner(name: str, description: str, config_type: type = ObliqueGri
     return decorate
 
 
+class StageTimer:
+    """``with timer("name"):`` adds the block's wall time to ``seconds["name"]`` (PlanResult.
+    stage_seconds); a stage that never ran is 0."""
+
+    def __init__(self):
+        self.seconds = {"planner": 0.0, "tour": 0.0, "trim": 0.0, "scoring": 0.0}
+
+    @contextlib.contextmanager
+    def __call__(self, stage: str):
+        started = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[stage] += time.perf_counter() - started
+
+
 def search_budget(time_limit_s: float, work_limit_points: int, evaluator: IncrementalEvaluator,
                   request: PlanRequest, progress: Progress, start_scoring_s: float,
                   start_views: int) -> Budget:
@@ -320,6 +337,12 @@ class PlanResult:
     """Share of the sample points that two or more of the plan's views see, the least a point
     needs to be reconstructed (with a re-plan's photos taken); None without samples. A budget
     too small for the scene shows here: a plan is refused only when it is 0."""
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+    """Wall time of the main stages of planning_time_s (the rest: checks and the take-off
+    site): ``planner`` (the planner, its start's views to its proposal), ``tour`` (every tour
+    solved, with its leg checks and climbs), ``trim`` (cutting a plan back to its budget,
+    e.g. after the tour's climbs over buildings, which count as images) and ``scoring`` (the
+    final prediction)."""
 
     @property
     def mean_reconstructability(self) -> float:
@@ -609,8 +632,10 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
         raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
                             "max_images 1 leaves one image, and a point is reconstructed only "
                             "from two views or more")
+    stages = StageTimer()
     try:
-        proposal = entry.plan(context, request, config, progress)
+        with stages("planner"):
+            proposal = entry.plan(context, request, config, progress)
     except ValueError as error:
         raise PlanningError(PlanningErrorCode.INVALID_REQUEST, str(error)) from None
     except PredictionError as error:  # e.g. pre-flight maps too large for learned_images
@@ -632,17 +657,20 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
             raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
                                 f"the plan needs {len(views)} images, over max_images "
                                 f"{constraints.max_images}: lower the overlap or fly higher")
-        views = _trim(views, images_left, context, request, progress)
+        with stages("trim"):
+            views = _trim(views, images_left, context, request, progress)
     cap = request.max_mission_views
     if cap and len(views) > cap:
         if not entry.fits_budget:
             raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN, _over_the_mission(len(views), cap))
-        views = _trim(views, cap, context, request, progress)
+        with stages("trim"):
+            views = _trim(views, cap, context, request, progress)
     # What one flight may hold: the budget's images left, and the mission's ceiling.
     limit = min([n for n in (images_left, cap) if n], default=0)
     progress.check_canceled()
 
-    ordered, climbs, unreachable = reachable_tour(views, context, request, progress)
+    with stages("tour"):
+        ordered, climbs, unreachable = reachable_tour(views, context, request, progress)
     path, length, flight_time = _flight_time(ordered, request)
     for _ in range(FLIGHT_TIME_ROUNDS):
         # The climbs over buildings are photos too, and the tour is what takes the time: a
@@ -656,9 +684,11 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
             keep = min(keep, len(views) - (len(ordered) - limit))
         if over_time:
             keep = min(keep, int(len(views) * 0.95 * constraints.max_flight_time_s / flight_time))
-        views = _trim(views, max(1, keep), context, request, progress)
+        with stages("trim"):
+            views = _trim(views, max(1, keep), context, request, progress)
         try:
-            ordered, climbs, unreachable = reachable_tour(views, context, request, progress)
+            with stages("tour"):
+                ordered, climbs, unreachable = reachable_tour(views, context, request, progress)
         except UnreachableView as error:  # say that it was the budget that left these views
             budget = " and ".join(
                 ([f"at most {limit} images"] if over_images else [])
@@ -681,7 +711,8 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
                             f"over buildings, over max_images {constraints.max_images}"
                             + (f" less the {flown_count(request)} taken" if request.flown else ""))
     _check_leg_lengths(ordered, request)
-    values, triangulated = _scored(context, request, ordered, progress)
+    with stages("scoring"):
+        values, triangulated = _scored(context, request, ordered, progress)
     if triangulated == 0:
         raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
                             f"the plan's {len(ordered)} images see no sample point from two views, "
@@ -690,7 +721,8 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
     result = PlanResult(ordered, path, length, flight_time, len(proposal),
                         int(len(proposal) - report.ok.sum()) + unreachable,
                         time.perf_counter() - started, climbs, values, progress.points_scored,
-                        None if triangulated is None else triangulated / len(context.samples))
+                        None if triangulated is None else triangulated / len(context.samples),
+                        stages.seconds)
     progress.report(progress.last_iteration + 1, len(ordered), result.mean_reconstructability,
                     result.p10_reconstructability)
     return result
