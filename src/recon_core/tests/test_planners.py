@@ -729,6 +729,38 @@ def test_probed_elimination_removes_the_same_views_for_less_work(small, predicto
     assert runs[8][2] < runs[0][2], runs
 
 
+@pytest.mark.parametrize("predictor", ["smith", "learned"])
+def test_a_cut_to_the_budget_starts_from_probed_bounds_and_keeps_the_same_views(small, predictor,
+                                                                                monkeypatch):
+    """Cutting a plan to its budget (the pipeline's trim after the tour's climbs, an
+    iteration's cut) removes the most redundant views whatever the threshold, so each value
+    it acts on must be exact. Starting from the probes' upper bounds, made exact only when
+    they reach the top, keeps the same views, with the learned predictor for less
+    prediction: the full test of every view made the trim of the 300 m goal plan take 95 s
+    (README, "Benchmarks"). Neither start is an exact greedy (a stale redundancy can rise as
+    views go), so the order of the removals may differ on ties."""
+    from recon_core.planning import optimise
+
+    rng = np.random.default_rng(6)
+    poses = [random_pose(rng, small) for _ in range(40)]
+    runs = {}
+    for probe in (0, 8):
+        monkeypatch.setattr(optimise, "PROBE_POINTS", probe)
+        evaluator = IncrementalEvaluator(small.samples.positions, small.samples.normals, CAMERA,
+                                         small.caster, make_predictor(predictor))
+        evaluator.add(poses)
+        threshold = float(np.quantile(evaluator.values[evaluator.views_per_point() > 0], 0.8))
+        work = evaluator.points_predicted
+        optimise.eliminate_redundant(evaluator, threshold, 34, lambda: None, remove_redundant=False)
+        runs[probe] = (evaluator.slots, evaluator.values, evaluator.points_predicted - work)
+        assert len(evaluator) == 34
+        np.testing.assert_allclose(evaluator.values, evaluator.from_scratch(), atol=1e-6)
+    assert sorted(runs[8][0]) == sorted(runs[0][0])
+    np.testing.assert_array_equal(runs[8][1], runs[0][1])
+    if predictor == "learned":
+        assert runs[8][2] < 0.8 * runs[0][2], runs
+
+
 def test_an_adjustment_scored_on_a_sample_applies_only_what_all_points_gain(small):
     """Candidate poses scored on a sample of the points: every applied move raises the
     capped objective over all points, and the search still finds moves."""

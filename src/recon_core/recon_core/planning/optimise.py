@@ -77,6 +77,8 @@ class Budget:
 
 PROBE_POINTS = 64
 """Points under the threshold that :func:`redundancy` predicts first (see there)."""
+BOUND = -1
+"""Heap stamp of an upper bound of a redundancy: older than every edit, so always stale."""
 
 
 def redundancy(evaluator: IncrementalEvaluator, slot: int, threshold: float, probe: int = 0) -> float:
@@ -92,9 +94,16 @@ def redundancy(evaluator: IncrementalEvaluator, slot: int, threshold: float, pro
     the threshold. Early in a plan most points are under it and nearly every view stays, so
     this costs a fraction of the full test, and the views the rule removes, and their order,
     are the same."""
+    return redundancy_or_bound(evaluator, slot, threshold, probe)[0]
+
+
+def redundancy_or_bound(evaluator: IncrementalEvaluator, slot: int, threshold: float,
+                        probe: int) -> tuple[float, bool]:
+    """(:func:`redundancy`, True), or (the probe's upper bound of it, False) where the probe
+    found a point that loses."""
     seen = evaluator.seen_by(slot)
     if len(seen) == 0:
-        return float("inf")
+        return float("inf"), True
     if probe:
         weak = seen[evaluator.values[seen] < threshold]
         if len(weak) > probe:
@@ -103,11 +112,11 @@ def redundancy(evaluator: IncrementalEvaluator, slot: int, threshold: float, pro
             bound = float((threshold + evaluator.values_after(fewest, remove=(slot,))
                            - evaluator.values[fewest]).min())
             if bound < threshold:
-                return bound
+                return bound, False
     edit = evaluator.try_edit(remove=(slot,))
     before = evaluator.values[edit.points]
     kept = np.where(before >= threshold, edit.values, threshold + edit.values - before)
-    return float(kept.min())
+    return float(kept.min()), True
 
 
 def eliminate_redundant(evaluator: IncrementalEvaluator, threshold: float, max_views: int,
@@ -135,15 +144,22 @@ def eliminate_redundant(evaluator: IncrementalEvaluator, threshold: float, max_v
     candidates = evaluator.slots if slots is None else list(slots)
     # Under the budget only the threshold rule removes views, and it needs exact values only
     # of the views at or over the threshold: the others may be probed (see redundancy).
-    probe = 0 if max_views and len(evaluator) > max_views else PROBE_POINTS
+    # Over it, the views go most redundant first whatever the threshold, so every value that
+    # reaches the top must be exact; the heap starts from the probes' upper bounds all the
+    # same, marked stale (stamp BOUND) so that each is made exact when it reaches the top
+    # (lazy greedy: an exact value at the top is at least every bound under it).
+    over_at_start = bool(max_views) and len(evaluator) > max_views
+    probe = 0 if over_at_start else PROBE_POINTS
     changed_at = np.zeros(len(evaluator.points), dtype=np.int64)
     edits = 1
     heap = []
     for slot in candidates:
         check_canceled()
-        known = not budget.expired()
-        heap.append((-redundancy(evaluator, slot, threshold, probe) if known else np.inf, slot,
-                     edits))
+        if budget.expired():
+            heap.append((np.inf, slot, edits))
+            continue
+        value, exact = redundancy_or_bound(evaluator, slot, threshold, PROBE_POINTS)
+        heap.append((-value, slot, BOUND if over_at_start and not exact else edits))
     heapq.heapify(heap)
     removed = 0
     views_only_raise = getattr(evaluator.predictor, "views_only_raise", False)
