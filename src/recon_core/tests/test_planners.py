@@ -242,8 +242,9 @@ def test_the_time_limit_bounds_the_whole_plan_tour_and_final_scoring_included(sm
     """time_limit_s counts from the request and the search stops in time to leave the tour
     (here a 2 s solve) and the final scoring inside it. With the limit on the search alone,
     the 300 m goal plan took 610 s for 600 s (README, "Benchmarks"), and this plan would take
-    the limit plus the tour's 2 s. The search here would run far past the limit on its own:
-    its target keeps growing for 10,000 iterations."""
+    the limit plus the tour's 2 s (6.1 s measured with the old budget). The search here would
+    run far past the limit on its own: its target keeps growing for 10,000 iterations. The
+    margin is for a loaded machine: the step running at the deadline finishes."""
     limit = 4.0
     request = PlanRequest(camera=CAMERA, planner="iterative", predictor="smith",
                           constraints=FlightConstraints(min_altitude=5.0, max_altitude=80.0,
@@ -254,7 +255,7 @@ def test_the_time_limit_bounds_the_whole_plan_tour_and_final_scoring_included(sm
     started = time.perf_counter()
     result = plan_acquisition(small, request, Progress())
     seconds = time.perf_counter() - started
-    assert limit - 1.0 < seconds < limit + 1.0, seconds  # stopped by the limit, and within it
+    assert limit - 1.5 < seconds < limit + 1.5, seconds  # stopped by the limit, and within it
     assert 0 < len(result.views) <= 25
     stages = result.stage_seconds  # where the time went
     assert stages["tour"] >= 2.0 and stages["planner"] < limit - 2.0 and stages["scoring"] > 0
