@@ -20,7 +20,10 @@ class TourConfig:
     """How hard the tour solver works."""
 
     time_limit_s: float = 1.0
-    """Guided local search time after the first solution (s); bounds planning latency."""
+    """Guided local search time after the first solution, per solve (s). The tour is solved
+    again after each round of leg checks (``safe_leg_rounds``), each time with this limit, so
+    a tour can take several times it (6.9 s and 26.5 s with 2 s on the 300 m bench block;
+    README, "Benchmarks")."""
     vertical_weight: float = 1.0
     """Scale of climbs and descents in the cost (>1 prefers level flight)."""
     safe_leg_neighbours: int = 8
