@@ -35,6 +35,9 @@ TIME_LIMIT_S = 180.0
 seconds reach it stopped there, not by its own rule. The 300 m iterative + learned row gets
 the issue's 10 minutes instead."""
 GOAL_LIMIT_S = 600.0
+TOUR_LIMIT_S = {100.0: 2.0, 200.0: 4.0, 300.0: 6.0}
+"""The tour's time limit per block, inside the planner's: the 800 stations of a 300 m plan
+toured in 11.0-11.2 km with 6 s, 12.5 km and a climb with 2 s (TourConfig.time_limit_s)."""
 
 
 def evaluation_rates(context: PlanningContext, predictor: str, views: int = 200,
@@ -80,7 +83,7 @@ def plan_once(context: PlanningContext, planner: str, predictor: str, block: flo
     constraints = FlightConstraints(min_altitude=20.0, max_altitude=120.0,
                                     max_images=0 if planner == "oblique" else MAX_IMAGES[block])
     request = PlanRequest(camera=CAMERA, planner=planner, predictor=predictor,
-                          constraints=constraints, tour=TourConfig(time_limit_s=2.0),
+                          constraints=constraints, tour=TourConfig(time_limit_s=TOUR_LIMIT_S[block]),
                           parameters={} if planner == "oblique" else {"time_limit_s": limit})
     progress = Progress()
     started = time.perf_counter()
@@ -91,7 +94,7 @@ def plan_once(context: PlanningContext, planner: str, predictor: str, block: flo
             "stopped_by_limit": planner != "oblique" and seconds >= limit,
             "mean": result.mean_reconstructability, "p10": result.p10_reconstructability,
             "path_length_m": result.path_length_m, "flight_time_s": result.flight_time_s,
-            "climb_views": result.climb_views,
+            "climb_views": result.climb_views, "tour_time_limit_s": TOUR_LIMIT_S[block],
             "time_limit_s": None if planner == "oblique" else limit}
 
 

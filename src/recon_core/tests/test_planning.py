@@ -287,6 +287,31 @@ def test_tour_leaves_and_returns_home_by_the_nearest_stations():
     np.testing.assert_allclose(steps, 2 * 40 * math.sin(math.radians(15)), rtol=1e-9)
 
 
+@pytest.mark.parametrize("neighbours", [8, 1])
+def test_the_tour_takes_its_time_limit_once_when_no_order_avoids_an_unsafe_leg(neighbours):
+    """Two rows of stations either side of a wall no leg passes: every order crosses it
+    twice. The leg-check rounds share one time limit and stop once a solution uses no leg
+    not yet checked (with 8 neighbours the crossings are checked up front; with 1 they are
+    learned in rounds). They used to solve again, with the whole limit each time, until
+    their 8 rounds were spent: 9 s for a 1 s limit."""
+    wall = ((0.0, 0.0, 13.0), (70.0, 2.0, 24.0))
+    checker = SafetyChecker(box_scene((GROUND, wall)))
+    constraints = FlightConstraints(min_distance_to_proxy=3.0)
+    positions = np.array([[x, y, 15.0] for y in (8.0, -8.0) for x in np.arange(-25.0, 26.0, 10.0)])
+
+    def legs_ok(starts, ends):
+        return checker.legs_ok(starts, ends, constraints)
+
+    started = time.perf_counter()
+    order = order_viewpoints(positions, np.array([0.0, 30.0, 1.0]),
+                             TourConfig(time_limit_s=1.0, safe_leg_neighbours=neighbours),
+                             legs_ok=legs_ok)
+    assert time.perf_counter() - started < 1.5
+    assert sorted(order.tolist()) == list(range(len(positions)))
+    toured = positions[order]
+    assert int((~legs_ok(toured[:-1], toured[1:])).sum()) == 2  # the two crossings, no more
+
+
 def test_tour_keeps_the_views_of_a_station_together_in_input_order():
     rng = np.random.default_rng(5)
     stations = np.column_stack([rng.uniform(-80, 80, (9, 2)), np.full(9, 40.0)])

@@ -289,7 +289,7 @@ def plan_iterative(context: PlanningContext, request: PlanRequest, config: Itera
         progress.report_values(1, evaluator)
     # the time counts from the request; the work from here, as smith2018's and zhou2020's
     # count from their start's views
-    budget = search_budget(config.time_limit_s, config.work_limit_points, evaluator, request,
+    budget = search_budget(config.time_limit_s, config.work_limit_points, evaluator, context, request,
                            progress, time.monotonic() - scoring_started, len(evaluator))
     first = progress.last_iteration + 1
     for iteration in range(first, first + config.max_iterations):

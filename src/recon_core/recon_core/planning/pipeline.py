@@ -277,18 +277,32 @@ class StageTimer:
             self.seconds[stage] += time.perf_counter() - started
 
 
+LEG_TIMING_VIEWS = 200
+"""The start's first views whose legs time the leg check for the tour's reserve."""
+RESERVE_MARGIN_SHARE = 0.01
+"""Share of the time limit kept on top of the estimated finish, for what the estimate
+misses (the 300 m bench goal's tour checks and scoring took 0.5 s more than estimated)."""
+
+
 def search_budget(time_limit_s: float, work_limit_points: int, evaluator: IncrementalEvaluator,
-                  request: PlanRequest, progress: Progress, start_scoring_s: float,
-                  start_views: int) -> Budget:
+                  context: PlanningContext, request: PlanRequest, progress: Progress,
+                  start_scoring_s: float, start_views: int) -> Budget:
     """The search's Budget. ``time_limit_s`` bounds the whole plan from the request
     (``progress.started``; now when a planner runs alone), so the search stops early enough
-    to leave what follows it inside the limit: the tour (its solver's time limit) and the
-    final scoring of the plan, timed per view as the start's scoring (``start_scoring_s`` for
-    ``start_views`` views) for as many views as the image budget (the start's count without
-    one). The work limit counts from now."""
+    to leave what follows it inside the limit: the tour (its legs checked up front, timed
+    here on the start's own legs, and its time limit) and the final scoring of the plan,
+    timed per view as the start's scoring (``start_scoring_s`` for ``start_views`` views),
+    both for as many views as the image budget (the start's count without one). The work
+    limit counts from now."""
     final_views = request.constraints.max_images or start_views
     per_view_s = start_scoring_s / start_views if start_views else 0.0
-    reserve = request.tour.time_limit_s + per_view_s * final_views
+    positions = evaluator.view_set().positions[:LEG_TIMING_VIEWS]
+    checked = time.monotonic()
+    context.safety.legs_ok(positions[:-1], positions[1:], request.constraints)
+    per_leg_s = (time.monotonic() - checked) / max(1, len(positions) - 1)
+    upfront_legs = (request.tour.safe_leg_neighbours + 2) * final_views
+    reserve = request.tour.time_limit_s + per_leg_s * upfront_legs + per_view_s * final_views
+    reserve += RESERVE_MARGIN_SHARE * time_limit_s
     return Budget.starting_now(time_limit_s, evaluator, work_limit_points, progress.started, reserve)
 
 

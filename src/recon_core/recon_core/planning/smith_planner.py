@@ -133,7 +133,7 @@ def plan_smith2018(context: PlanningContext, request: PlanRequest, config: Smith
     settings = AdjustSettings(config.step_m, config.step_deg, config.evaluations_per_view,
                               target_for(request.predictor, config.target), config.min_gain,
                               config.sample_points)
-    budget = search_budget(config.time_limit_s, config.work_limit_points, evaluator, request,
+    budget = search_budget(config.time_limit_s, config.work_limit_points, evaluator, context, request,
                            progress, scoring_s, len(slots))
     adjust_views(evaluator, slots, settings, context.safety, constraints,
                  progress.check_canceled, config.max_sweeps, budget,

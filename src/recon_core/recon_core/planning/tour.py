@@ -3,6 +3,7 @@ every leg between consecutive viewpoints clear of the proxy."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -13,6 +14,12 @@ from scipy.spatial.distance import cdist
 
 COST_ROWS_PER_STEP = 256
 """Distance-matrix rows built between two stop checks."""
+FIRST_SOLVE_SHARE = 0.6
+"""Share of the tour's time limit that the first solve searches; the rest is for the
+leg-check rounds, whose solves start from the last order and need only remove its unsafe
+legs."""
+POLISH_MIN_SHARE = 0.1
+"""The last tour is searched on with the time left when at least this share of the limit is."""
 
 
 @dataclass
@@ -20,10 +27,13 @@ class TourConfig:
     """How hard the tour solver works."""
 
     time_limit_s: float = 1.0
-    """Guided local search time after the first solution, per solve (s). The tour is solved
-    again after each round of leg checks (``safe_leg_rounds``), each time with this limit, so
-    a tour can take several times it (6.9 s and 26.5 s with 2 s on the 300 m bench block;
-    README, "Benchmarks")."""
+    """Time for the tour's solves and the leg checks between them (s), after the legs
+    checked up front (``safe_leg_neighbours`` + 2 per station; 1 s for 800 stations on the
+    300 m bench block). The first solve searches FIRST_SOLVE_SHARE of it, each solve after a
+    round of leg checks (``safe_leg_rounds``) half of what is left then, and the last tour is
+    searched on with the rest: the rounds share the limit instead of taking it each (with
+    2 s, that block's tour took 6.9 s and 26.5 s when they did; README, "Benchmarks"). Its
+    800 stations: 12.5 km and one unsafe leg left (a climb) with 2 s, 11.0-11.2 km with 6 s."""
     vertical_weight: float = 1.0
     """Scale of climbs and descents in the cost (>1 prefers level flight)."""
     safe_leg_neighbours: int = 8
@@ -82,21 +92,31 @@ def order_viewpoints(positions: np.ndarray, home: np.ndarray, config: TourConfig
     if len(nodes) > 2:
         back = nodes[0] if end is None else np.asarray(end, dtype=float).reshape(3)
         leg_state = None if legs_ok is None else _neighbour_legs(nodes, config, legs_ok, takeoff, back)
-        for _ in range(1 + (config.safe_leg_rounds if legs_ok is not None else 0)):
-            penalised = None if leg_state is None else leg_state != SAFE
-            station_order = _solve(nodes, config, should_stop, penalised, station_order, end)
+        deadline = time.perf_counter() + config.time_limit_s
+        share = 1.0 if leg_state is None else FIRST_SOLVE_SHARE
+        for _ in range(1 + (config.safe_leg_rounds if leg_state is not None else 0)):
+            station_order = _solve(nodes, share * max(0.0, deadline - time.perf_counter()), config,
+                                   should_stop, None if leg_state is None else leg_state != SAFE,
+                                   station_order, end)
             if leg_state is None or (should_stop is not None and should_stop()):
                 break
-            sequence = station_order + 1  # node ids
-            starts, ends = sequence[:-1], sequence[1:]
+            starts, ends = station_order[:-1] + 1, station_order[1:] + 1  # node ids
             unknown = leg_state[starts, ends] == UNKNOWN
-            if unknown.any():
-                verdict = np.where(legs_ok(nodes[starts[unknown]], nodes[ends[unknown]]),
-                                   SAFE, UNSAFE)
-                leg_state[starts[unknown], ends[unknown]] = verdict
-                leg_state[ends[unknown], starts[unknown]] = verdict
-            if np.all(leg_state[starts, ends] == SAFE):
+            if not unknown.any():
+                break  # nothing new to learn: every leg safe, or unsafe ones no order avoided
+            verdict = np.where(legs_ok(nodes[starts[unknown]], nodes[ends[unknown]]), SAFE, UNSAFE)
+            leg_state[starts[unknown], ends[unknown]] = verdict
+            leg_state[ends[unknown], starts[unknown]] = verdict
+            if np.all(leg_state[starts, ends] == SAFE) or time.perf_counter() >= deadline:
                 break
+            share = 0.5
+        left = deadline - time.perf_counter()
+        if (leg_state is not None and left > POLISH_MIN_SHARE * config.time_limit_s
+                and not (should_stop is not None and should_stop())):
+            # The time left shortens the tour with no more unchecked or unsafe legs than it
+            # has: each costs unsafe_leg_penalty_m more, longer than a whole tour.
+            station_order = _solve(nodes, left, config, should_stop, leg_state != SAFE,
+                                   station_order, end)
     stations = by_input[station_order]
     rank = np.empty(len(stations), dtype=np.int64)
     rank[stations] = np.arange(len(stations))
@@ -132,13 +152,14 @@ def _neighbour_legs(nodes: np.ndarray, config: TourConfig, legs_ok: LegCheck, ta
     return state
 
 
-def _solve(nodes: np.ndarray, config: TourConfig, should_stop: Callable[[], bool] | None,
-           penalised: np.ndarray | None, initial_order: np.ndarray,
-           end: np.ndarray | None = None) -> np.ndarray:
+def _solve(nodes: np.ndarray, search_s: float, config: TourConfig,
+           should_stop: Callable[[], bool] | None, penalised: np.ndarray | None,
+           initial_order: np.ndarray, end: np.ndarray | None = None) -> np.ndarray:
     """Order of nodes[1:] (as indices from 0) in a closed tour from nodes[0], improved from
-    ``initial_order``, which is returned when stopped before the search starts. Legs where
-    ``penalised`` (nodes x nodes) is True cost ``unsafe_leg_penalty_m`` more. With ``end``,
-    the way back to nodes[0] costs the distance to ``end`` instead: an open tour ending there."""
+    ``initial_order`` by guided local search for ``search_s`` seconds; ``initial_order`` is
+    returned when stopped before the search starts. Legs where ``penalised`` (nodes x nodes)
+    is True cost ``unsafe_leg_penalty_m`` more. With ``end``, the way back to nodes[0] costs
+    the distance to ``end`` instead: an open tour ending there."""
     stop = should_stop or (lambda: False)
     scale = np.array([1.0, 1.0, config.vertical_weight])
     scaled = nodes * scale
@@ -161,7 +182,7 @@ def _solve(nodes: np.ndarray, config: TourConfig, should_stop: Callable[[], bool
     params = pywrapcp.DefaultRoutingSearchParameters()
     params.local_search_metaheuristic = (
         routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH)
-    params.time_limit.FromMilliseconds(max(1, int(1000 * config.time_limit_s)))
+    params.time_limit.FromMilliseconds(max(1, int(1000 * search_s)))
     routing.AddSearchMonitor(routing.solver().CustomLimit(stop))
     initial = routing.ReadAssignmentFromRoutes([(np.asarray(initial_order) + 1).tolist()], True)
     solution = routing.SolveFromAssignmentWithParameters(initial, params)

@@ -125,7 +125,7 @@ def plan_zhou2020(context: PlanningContext, request: PlanRequest, config: Zhou20
     scoring_started = time.monotonic()
     evaluator.add(poses)
     progress.report_values(1, evaluator)
-    budget = search_budget(config.time_limit_s, config.work_limit_points, evaluator, request,
+    budget = search_budget(config.time_limit_s, config.work_limit_points, evaluator, context, request,
                            progress, time.monotonic() - scoring_started, len(poses))
     # Iteration 1 is the dense start, 2 the elimination (reported as it goes).
     eliminate_redundant(evaluator, target_for(request.predictor, config.target),
