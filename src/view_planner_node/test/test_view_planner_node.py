@@ -128,6 +128,9 @@ def test_every_planner_runs_through_the_action(graph, planner, parameters):
     assert feedback[-1].p10_reconstructability == pytest.approx(result.p10_reconstructability)
     assert feedback[-1].num_views == len(result.path.poses) - 4
     assert result.mean_reconstructability > 0 and result.flight_time_s > 0
+    stages = (result.search_time_s, result.tour_time_s, result.trim_time_s, result.scoring_time_s)
+    assert result.tour_time_s > 0 and result.scoring_time_s > 0 and min(stages) >= 0
+    assert sum(stages) <= result.planning_time_s + 1e-3  # each stage's seconds, inside the total
     # The views' poses on the path are the viewpoints, with their camera orientation.
     on_path = np.array([[q.pose.position.x, q.pose.position.y, q.pose.position.z, q.pose.orientation.x,
                          q.pose.orientation.y, q.pose.orientation.z, q.pose.orientation.w]

@@ -81,6 +81,17 @@ INFLIGHT_QOS = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
 
 
+STAGE_FIELDS = {"planner": "search_time_s", "tour": "tour_time_s", "trim": "trim_time_s",
+                "scoring": "scoring_time_s"}
+"""PlanResult.stage_seconds keys -> the action results' fields."""
+
+
+def fill_stage_times(result, stage_seconds: dict[str, float]) -> None:
+    """The result's per-stage seconds (PlanAcquisition and ReplanMission results)."""
+    for stage, name in STAGE_FIELDS.items():
+        setattr(result, name, float(stage_seconds.get(stage, 0.0)))
+
+
 def _or_default(value, default):
     """Goal fields use 0 for 'the server default'."""
     return value if value else default
@@ -385,6 +396,7 @@ class ViewPlannerNode(Node):
                              f", {100 * plan.covered_fraction:.0f} % of the sample points seen "
                              "from two views"))
         result.planning_time_s = plan.planning_time_s
+        fill_stage_times(result, plan.stage_seconds)
         result.path_length_m, result.flight_time_s = plan.path_length_m, plan.flight_time_s
         result.mean_reconstructability = plan.mean_reconstructability
         result.p10_reconstructability = plan.p10_reconstructability
@@ -503,6 +515,7 @@ class ViewPlannerNode(Node):
         result.viewpoints.header.stamp = self.get_clock().now().to_msg()
         result.error_code = ReplanResult.OK
         result.planning_time_s = time.perf_counter() - started
+        fill_stage_times(result, plan.stage_seconds)
         result.path_length_m, result.flight_time_s = plan.path_length_m, plan.flight_time_s
         result.mean_before = float(before.mean()) if before is not None else 0.0
         result.mean_after = plan.mean_reconstructability
