@@ -528,7 +528,8 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--spacing", type=float, default=2.0,
                       help="proxy sample spacing for scoring (m)")
     plan.add_argument("--seed", type=int, default=0)
-    plan.add_argument("--tour-time", type=float, default=2.0, help="tour solver time limit (s)")
+    plan.add_argument("--tour-time", type=float, default=2.0,
+                      help="the tour's time limit (s): its solves and leg-check rounds share it")
     plan.add_argument("--firmware", choices=["px4", "ardupilot", "generic"], default="px4")
     plan.add_argument("--camera", choices=sorted(CAMERA_PRESETS), default=None,
                       help="a mapping drone's camera (docs/cameras.md); overrides --image-width, "

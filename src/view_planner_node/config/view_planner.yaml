@@ -30,7 +30,9 @@
     front_overlap: 0.8
     side_overlap: 0.7
     oblique_pitch_deg: 45.0
-    # Tour solver time budget (s); a cancel interrupts it at once.
+    # The tour's time limit (s): its solves and the leg-check rounds between them share it,
+    # after ~10 legs per station checked up front (TourConfig.time_limit_s). A cancel
+    # interrupts it at once.
     tour_time_limit_s: 0.8
     # Geofence polygon as flat x0, y0, x1, y1, ... in map metres; fewer than 3 points = none.
     geofence: [0.0]

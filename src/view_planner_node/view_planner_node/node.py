@@ -126,7 +126,7 @@ PARAMETER_DESCRIPTIONS = {
     "sample_spacing": "spacing of the proxy sample points (m)",
     "side_overlap": "default side overlap (0..1)",
     "speed": "cruise speed for time estimates (m/s)",
-    "tour_time_limit_s": "tour solver time budget (s)",
+    "tour_time_limit_s": "the tour's time limit (s), its solves and leg-check rounds together",
     **PREDICTOR_OPTION_PARAMETERS,
 }
 """What each parameter means (its descriptor); config/*.yaml says more."""
