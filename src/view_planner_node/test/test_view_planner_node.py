@@ -13,10 +13,10 @@ import trimesh
 from rclpy.action import ActionClient
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from view_planner_node.node import ViewPlannerNode
+from view_planner_node.node import ViewPlannerNode, fill_stage_times
 
 from recon_core.msgconv import fill_mesh
-from recon_interfaces.action import PlanAcquisition
+from recon_interfaces.action import PlanAcquisition, ReplanMission
 from recon_interfaces.msg import ProxyMesh
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -232,3 +232,13 @@ def test_the_bridges_limits_reach_every_request():
         request = planner.request_from_goal(goal("smith2018"))
         assert not request.constraints.above_ground and request.max_leg_m == 500.0
         assert not request.grid.follow_terrain
+
+
+def test_both_planning_results_carry_the_stage_seconds():
+    """PlanResult.stage_seconds go into PlanAcquisition's and ReplanMission's results, each
+    stage to its own field (the re-plan's path is not run here)."""
+    stages = {"planner": 1.5, "tour": 2.25, "trim": 0.5, "scoring": 0.75}
+    for result in (PlanAcquisition.Result(), ReplanMission.Result()):
+        fill_stage_times(result, stages)
+        assert (result.search_time_s, result.tour_time_s, result.trim_time_s,
+                result.scoring_time_s) == (1.5, 2.25, 0.5, 0.75)
