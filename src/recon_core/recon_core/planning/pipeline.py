@@ -296,7 +296,7 @@ def search_budget(time_limit_s: float, work_limit_points: int, evaluator: Increm
     limit counts from now."""
     final_views = request.constraints.max_images or start_views
     per_view_s = start_scoring_s / start_views if start_views else 0.0
-    positions = evaluator.view_set().positions[:LEG_TIMING_VIEWS]
+    positions = evaluator.view_set(evaluator.slots[:LEG_TIMING_VIEWS]).positions
     checked = time.monotonic()
     context.safety.legs_ok(positions[:-1], positions[1:], request.constraints)
     per_leg_s = (time.monotonic() - checked) / max(1, len(positions) - 1)
