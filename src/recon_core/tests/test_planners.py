@@ -461,7 +461,7 @@ def test_a_home_leg_through_a_tower_gets_a_climb_over(downtown):
     request = PlanRequest(camera=CAMERA, constraints=constraints, home=home)
     ordered, climbs = safe_tour(ViewSet(position, look_at(position[0], [0.0, 40.0, 20.0])[None], CAMERA),
                                 downtown, request, Progress())
-    assert climbs == 4 and len(ordered) == 5
+    assert climbs.tolist() == [0, 1, 3, 4] and len(ordered) == 5
     assert np.all(np.delete(ordered.positions, 2, axis=0)[:, 2] >= 51.0 + 5.0)  # all but the view
     assert validate_mission(ordered, MissionLimits(constraints), SafetyChecker(downtown.mesh),
                             home=home) == []
@@ -480,7 +480,7 @@ def test_a_leg_no_order_avoids_gets_a_climb_over(downtown):
     from recon_core.planning.pipeline import safe_tour
     ordered, climbs = safe_tour(ViewSet(positions, views_rot, CAMERA), downtown, request,
                                 Progress())
-    assert entry.name == "oblique" and climbs == 4 and len(ordered) == 6
+    assert entry.name == "oblique" and climbs.tolist() == [1, 2, 4, 5] and len(ordered) == 6
     np.testing.assert_allclose(ordered.positions[[0, 3]], positions)
     assert np.all(ordered.positions[[1, 2, 4, 5], 2] >= 51.0 + 5.0)
     assert validate_mission(ordered, MissionLimits(constraints), SafetyChecker(downtown.mesh),
@@ -524,7 +524,7 @@ def test_a_view_no_safe_leg_reaches_is_dropped_and_the_rest_is_toured():
         safe_tour(views, context, request, Progress())
     assert caught.value.view == 8  # the courtyard view, not its partner outside
     ordered, climbs, dropped = reachable_tour(views, context, request, Progress())
-    assert dropped == 1 and climbs == 0 and len(ordered) == len(views) - 1
+    assert dropped == 1 and len(climbs) == 0 and len(ordered) == len(views) - 1
     assert not np.any(np.all(np.isclose(ordered.positions, [0.0, 0.0, 20.0]), axis=1))
     assert validate_mission(ordered, MissionLimits(constraints), SafetyChecker(mesh)) == []
     # More unreachable views than a tenth of the plan: the plan fails with the reason.
@@ -784,17 +784,23 @@ def test_an_adjustment_scored_on_a_sample_applies_only_what_all_points_gain(smal
     assert moved > 0
 
 
-def test_a_planner_within_the_budget_leaves_room_for_its_climbs(downtown):
+def test_a_planner_within_the_budget_leaves_room_for_its_climbs(downtown, monkeypatch):
     """Three views each side of the centre tower, which no leg under its top can pass: the
     tour needs a climb over it and another on the way back home (four more photos). A planner
-    that plans within max_images = 8 gives up two views instead of failing with 10 images."""
+    that plans within max_images = 8 gives up two views instead of failing with 10 images.
+    The views go from the tour as it is, climbs kept, without ordering it again (the 300 m
+    goal plan's second tour took 7 s), and the trim's prediction is the plan's score."""
     from recon_core.geometry.camera import ViewSet
-    from recon_core.planning.pipeline import PlannerEntry
+    from recon_core.planning import pipeline
+    from recon_core.planning.pipeline import PlannerEntry, score_views
 
     positions = np.array([[x, y, 30.0] for y in (-18.0, 18.0) for x in (-6.0, 0.0, 6.0)])
     views = ViewSet(positions, np.stack([look_at(p, [p[0], 0.0, 20.0]) for p in positions]), CAMERA)
     PLANNERS["fixed_views"] = PlannerEntry("fixed_views", "these six views", lambda *_: views,
                                            fits_budget=True)
+    tours = []
+    monkeypatch.setattr(pipeline, "order_viewpoints",
+                        lambda *args, **kwargs: tours.append(1) or order_viewpoints(*args, **kwargs))
     try:
         request = PlanRequest(camera=CAMERA, planner="fixed_views", constraints=FlightConstraints(
             min_altitude=5.0, max_altitude=100.0, min_distance_to_proxy=5.0, max_images=8),
@@ -802,9 +808,38 @@ def test_a_planner_within_the_budget_leaves_room_for_its_climbs(downtown):
         result = plan_acquisition(downtown, request)
     finally:
         del PLANNERS["fixed_views"]
-    assert result.climb_views == 4 and len(result.views) == 8
+    assert result.climb_views == 4 and len(result.views) == 8 and len(tours) == 1
     assert validate_mission(result.views, MissionLimits(request.constraints),
                             SafetyChecker(downtown.mesh), home=request.home) == []
+    np.testing.assert_allclose(result.values, score_views(downtown, request, result.views, Progress()))
+
+
+def test_a_trim_out_of_time_cuts_at_once_the_views_others_see_best(small):
+    """A trim past its deadline predicts nothing to choose: the views whose points the most
+    other views also see go, in one step, and the rest keep their order. With time, the
+    trim tests only the likeliest views and keeps its choice exact for them."""
+    from recon_core.geometry.camera import ViewSet
+    from recon_core.planning.pipeline import _likely_redundant, _trim, score_views
+
+    rng = np.random.default_rng(11)
+    poses = [random_pose(rng, small) for _ in range(40)]
+    views = ViewSet(np.array([p.position for p in poses]), np.stack([p.rotation for p in poses]), CAMERA)
+    request = PlanRequest(camera=CAMERA, predictor="smith")
+    full = small.evaluator("smith", CAMERA)
+    full.add(poses)
+    likeliest = _likely_redundant(full, np.arange(40))
+    per_point = full.views_per_point()
+    weakest = [per_point[full.seen_by(slot)].min() for slot in likeliest if len(full.seen_by(slot))]
+    assert weakest == sorted(weakest, reverse=True) and weakest[0] > weakest[-1]
+    kept, evaluator = _trim(views, 34, small, request, Progress(), deadline=0.0)
+    assert kept.tolist() == sorted(set(range(40)) - set(likeliest[:6]))
+    assert evaluator.points_predicted <= 2 * full.points_predicted  # the build and one removal
+    np.testing.assert_allclose(evaluator.values, evaluator.from_scratch(), atol=1e-9)
+    pinned = np.array(likeliest[:6])  # e.g. the climbs of a tour: they stay
+    kept, evaluator = _trim(views, 30, small, request, Progress(), pinned=pinned)
+    assert len(kept) == 36 and set(pinned) <= set(kept.tolist())
+    np.testing.assert_allclose(evaluator.values, score_views(small, request, views.subset(kept),
+                                                             Progress()))
 
 
 def test_zhou2020s_pushes_out_of_obstacles_can_be_canceled(small):

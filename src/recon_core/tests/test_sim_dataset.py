@@ -436,3 +436,20 @@ def test_the_image_branch_trains_on_the_dataset_and_fills_the_eval_column(tiny, 
         return json.loads(record["history"])[-1]["val_mean_rise_with_fewer_views"]
 
     assert 0.0 <= last_rise(penalised) < last_rise(record), (last_rise(record), last_rise(penalised))
+
+
+def test_depth_maps_round_trip_with_far_and_missing_hits_as_no_hit(tmp_path):
+    """A depth beyond float16's range (a ray grazing a ground plane to the horizon) is stored
+    as no hit, like a ray that meets nothing, without an overflow warning; near depths come
+    back to float16's precision."""
+    import warnings
+
+    from recon_core.sim.dataset import load_depth, save_depth
+
+    depth = np.array([[12.25, 99.9], [np.inf, 1.0e6]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        save_depth(tmp_path / "d.npz", depth)
+    loaded = load_depth(tmp_path / "d.npz")
+    np.testing.assert_allclose(loaded[0], depth[0], rtol=1e-3)
+    assert np.isposinf(loaded[1]).all()

@@ -137,8 +137,8 @@ def eliminate_redundant(evaluator: IncrementalEvaluator, threshold: float, max_v
     on if one reaches the threshold: the views removed do not depend on the order in which
     redundancies were computed, nor on probing. Once the budget is spent, the views still
     over ``max_views`` go in one step, most redundant first by the values known then (views
-    whose redundancy was not computed in time go last), so a dense start meets the image
-    budget without overrunning the time.
+    whose redundancy was not computed in time go last, in the order of ``slots``), so a dense
+    start meets the image budget without overrunning the time.
     """
     budget = budget or Budget()
     candidates = evaluator.slots if slots is None else list(slots)
@@ -187,7 +187,9 @@ def eliminate_redundant(evaluator: IncrementalEvaluator, threshold: float, max_v
         check_canceled()
         over_budget = bool(max_views) and len(evaluator) > max_views
         if over_budget and budget.expired():
-            excess = [slot for _, slot, _ in sorted(heap)][:len(evaluator) - max_views]
+            rank = {slot: index for index, slot in enumerate(candidates)}
+            excess = [slot for _, slot, _ in sorted(heap, key=lambda entry: (entry[0], rank[entry[1]]))]
+            excess = excess[:len(evaluator) - max_views]
             evaluator.remove(excess)
             return removed + len(excess)
         if not over_budget and budget.expired():

@@ -497,10 +497,11 @@ MAX_UNREACHABLE_SHARE = 0.1
 
 
 def reachable_tour(views: ViewSet, context: PlanningContext, request: PlanRequest,
-                   progress: Progress) -> tuple[ViewSet, int, int]:
+                   progress: Progress) -> tuple[ViewSet, np.ndarray, int]:
     """:func:`safe_tour`, dropping a view that no safe leg reaches (one in a pocket between
     buildings under the altitude ceiling) and ordering again, for up to MAX_UNREACHABLE_SHARE
-    of the views. Returns the ordered views, the climbs added and the views dropped."""
+    of the views. Returns the ordered views, the rows of the climbs added and the views
+    dropped."""
     dropped = 0
     while True:
         try:
@@ -514,13 +515,13 @@ def reachable_tour(views: ViewSet, context: PlanningContext, request: PlanReques
 
 
 def safe_tour(views: ViewSet, context: PlanningContext, request: PlanRequest,
-              progress: Progress) -> tuple[ViewSet, int]:
+              progress: Progress) -> tuple[ViewSet, np.ndarray]:
     """The views in a tour whose every leg keeps the clearance, as the mission bridge checks
     it (planning.constraints.flight_path): the solver routes around buildings, and a leg no
     order avoids gets two nadir views above its ends (a climb over the buildings). The legs
     from above home to the first view and from the last back above home count too, and the
     take-off climb at home must be clear (PlanningError otherwise). Returns the views and
-    the climbs added."""
+    the rows of the climbs added."""
     constraints = request.constraints
     home = np.asarray(request.home, dtype=float).reshape(3)
 
@@ -535,14 +536,11 @@ def safe_tour(views: ViewSet, context: PlanningContext, request: PlanRequest,
     progress.check_canceled()
     views = views.subset(order)
     positions = views.positions
-    # The path flown: from above home at the first view's height (in the air: from the
-    # vehicle), the views, back to above home at the last one's height.
-    begin = [home[0], home[1], positions[0, 2]] if start is None else start[0]
-    chain = np.vstack([begin, positions, [home[0], home[1], positions[-1, 2]]])
+    chain = _legs_flown(positions, request)
     offset = 1
     bad = np.nonzero(~legs_ok(chain[:-1], chain[1:]))[0]
     if len(bad) == 0:
-        return _clear_takeoff(views, home, request, context), 0
+        return _clear_takeoff(views, home, request, context), np.zeros(0, dtype=np.int64)
     nadir = gimbal_to_optical(0.0, -90.0)
     new_positions, new_rotations, begin = [], [], 0
     for leg in bad:
@@ -564,8 +562,20 @@ def safe_tour(views: ViewSet, context: PlanningContext, request: PlanRequest,
         begin = cut
     new_positions.append(positions[begin:])
     new_rotations.append(views.rotations[begin:])
+    first_rows = np.cumsum([len(part) for part in new_positions])[:-1:2]  # each climb's first
     views = ViewSet(np.vstack(new_positions), np.concatenate(new_rotations), views.camera)
-    return _clear_takeoff(views, home, request, context), 2 * len(bad)
+    return (_clear_takeoff(views, home, request, context),
+            np.sort(np.concatenate([first_rows, first_rows + 1])))
+
+
+def _legs_flown(positions: np.ndarray, request: PlanRequest) -> np.ndarray:
+    """The chain of points whose legs the tour flies: from above home at the first view's
+    height (in the air: from the vehicle, ``request.start``), the views, back to above home
+    at the last one's height."""
+    home = np.asarray(request.home, dtype=float).reshape(3)
+    start = request.start
+    begin = [home[0], home[1], positions[0, 2]] if start is None else np.reshape(start, 3)
+    return np.vstack([begin, positions, [home[0], home[1], positions[-1, 2]]])
 
 
 def _clear_takeoff(views: ViewSet, home: np.ndarray, request: PlanRequest,
@@ -595,16 +605,47 @@ def _flight_time(views: ViewSet, request: PlanRequest) -> tuple[np.ndarray, floa
     return path, length, length / request.constraints.speed + request.photo_time_s * len(views)
 
 
+TRIM_CANDIDATES_PER_VIEW = 8
+"""Views tested per view a trim removes (at least TRIM_MIN_CANDIDATES): those whose points
+the most other views also see (see _likely_redundant)."""
+TRIM_MIN_CANDIDATES = 32
+
+
 def _trim(views: ViewSet, keep: int, context: PlanningContext, request: PlanRequest,
-          progress: Progress) -> ViewSet:
-    """The ``keep`` views whose removal costs least in predicted reconstructability (the
-    min-max elimination run past its threshold), next to the views already flown."""
+          progress: Progress, pinned: np.ndarray | None = None,
+          deadline: float = math.inf) -> tuple[np.ndarray, IncrementalEvaluator]:
+    """The rows of ``views`` to keep, in their order: every ``pinned`` row (the climbs over
+    buildings) and the ``keep`` others whose removal costs least in predicted
+    reconstructability (the min-max elimination run past its threshold, next to the views
+    already flown); and the evaluator that holds them with the flown views, which the plan's
+    scoring reuses. Only the likeliest views are tested (TRIM_CANDIDATES_PER_VIEW), and the
+    testing stops at ``deadline`` (time.monotonic()): the views still over then go most
+    redundant first by what is known, so a trim of the 300 m goal plan after its tour's
+    climb no longer tests all 800 views with the learned predictor (20 s, README
+    "Benchmarks")."""
     evaluator = context.evaluator(request.predictor, request.camera, progress.check_canceled)
-    flown = len(evaluator.add(poses_of(request.flown)))
-    movable = evaluator.add(poses_of(views))
-    eliminate_redundant(evaluator, target_for(request.predictor, 0.0), keep + flown,
-                        progress.check_canceled, slots=movable, remove_redundant=False)
-    return evaluator.view_set([slot for slot in evaluator.slots if slot >= flown])
+    evaluator.add(poses_of(request.flown))
+    slots = np.asarray(evaluator.add(poses_of(views)), dtype=np.int64)
+    movable = np.delete(slots, [] if pinned is None else pinned)
+    surplus = len(movable) - keep
+    if surplus > 0:
+        tested = max(TRIM_MIN_CANDIDATES, TRIM_CANDIDATES_PER_VIEW * surplus)
+        eliminate_redundant(evaluator, target_for(request.predictor, 0.0), len(evaluator) - surplus,
+                            progress.check_canceled, Budget(deadline=deadline),
+                            slots=_likely_redundant(evaluator, movable)[:tested],
+                            remove_redundant=False)
+    return np.nonzero(np.isin(slots, evaluator.slots))[0], evaluator
+
+
+def _likely_redundant(evaluator: IncrementalEvaluator, slots: np.ndarray) -> list[int]:
+    """``slots``, likeliest to go without loss first: by the fewest views that see one of
+    the view's points (a point seen twice needs both), then by the mean over its points; a
+    view that sees nothing first."""
+    per_point = evaluator.views_per_point()
+    counts = [per_point[evaluator.seen_by(slot)] for slot in slots]
+    weakest = np.array([c.min() if len(c) else np.inf for c in counts])
+    mean = np.array([c.mean() if len(c) else np.inf for c in counts])
+    return [int(slots[i]) for i in np.lexsort((-mean, -weakest))]
 
 
 def with_takeoff_home(request: PlanRequest, context: PlanningContext) -> PlanRequest:
@@ -666,19 +707,25 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
         raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
                             f"all {len(proposal)} proposed viewpoints violate the constraints "
                             f"(first: {'; '.join(report.reasons(0))})")
+    # A trim tests views until the planner's time limit (less the margin), then cuts at once.
+    time_limit_s = getattr(config, "time_limit_s", 0.0)
+    trim_deadline = (progress.started + time_limit_s * (1.0 - RESERVE_MARGIN_SHARE) if time_limit_s
+                     else math.inf)
     if constraints.max_images and len(views) > images_left:
         if not entry.fits_budget:
             raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
                                 f"the plan needs {len(views)} images, over max_images "
                                 f"{constraints.max_images}: lower the overlap or fly higher")
         with stages("trim"):
-            views = _trim(views, images_left, context, request, progress)
+            views = views.subset(_trim(views, images_left, context, request, progress,
+                                       deadline=trim_deadline)[0])
     cap = request.max_mission_views
     if cap and len(views) > cap:
         if not entry.fits_budget:
             raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN, _over_the_mission(len(views), cap))
         with stages("trim"):
-            views = _trim(views, cap, context, request, progress)
+            views = views.subset(_trim(views, cap, context, request, progress,
+                                       deadline=trim_deadline)[0])
     # What one flight may hold: the budget's images left, and the mission's ceiling.
     limit = min([n for n in (images_left, cap) if n], default=0)
     progress.check_canceled()
@@ -686,20 +733,33 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
     with stages("tour"):
         ordered, climbs, unreachable = reachable_tour(views, context, request, progress)
     path, length, flight_time = _flight_time(ordered, request)
+    scored = None  # an evaluator that holds the flown views and `ordered`, once a trim made one
     for _ in range(FLIGHT_TIME_ROUNDS):
         # The climbs over buildings are photos too, and the tour is what takes the time: a
         # planner that plans within the budget gives up views until the toured plan fits.
         over_images = bool(limit) and len(ordered) > limit
         over_time = bool(constraints.max_flight_time_s) and flight_time > constraints.max_flight_time_s
-        if not (over_images or over_time) or not entry.fits_budget or len(views) <= 1:
+        movable = len(ordered) - len(climbs)
+        if not (over_images or over_time) or not entry.fits_budget or movable <= 1:
             break
-        keep = len(views) - 1
+        keep = movable - 1
         if over_images:
-            keep = min(keep, len(views) - (len(ordered) - limit))
+            keep = min(keep, movable - (len(ordered) - limit))
         if over_time:
-            keep = min(keep, int(len(views) * 0.95 * constraints.max_flight_time_s / flight_time))
+            keep = min(keep, int(movable * 0.95 * constraints.max_flight_time_s / flight_time))
         with stages("trim"):
-            views = _trim(views, max(1, keep), context, request, progress)
+            kept, scored = _trim(ordered, max(1, keep), context, request, progress, climbs,
+                                 trim_deadline)
+        # Views left out of a tour leave a tour: only the legs that join their neighbours
+        # are new, so the order (and its climbs) stays when those keep the clearance too.
+        shorter, kept_climbs = ordered.subset(kept), np.isin(kept, climbs)
+        legs = _legs_flown(shorter.positions, request)
+        if context.safety.legs_ok(legs[:-1], legs[1:], constraints).all():
+            ordered = _clear_takeoff(shorter, np.asarray(request.home, dtype=float), request, context)
+            climbs = np.nonzero(kept_climbs)[0]
+            path, length, flight_time = _flight_time(ordered, request)
+            continue
+        views, scored = shorter.subset(np.nonzero(~kept_climbs)[0]), None
         try:
             with stages("tour"):
                 ordered, climbs, unreachable = reachable_tour(views, context, request, progress)
@@ -718,15 +778,15 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
                             f"{constraints.max_flight_time_s:.0f} s")
     if cap and len(ordered) > cap:
         raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
-                            _over_the_mission(len(ordered), cap) + f" ({climbs} climbs over buildings)")
+                            _over_the_mission(len(ordered), cap) + f" ({len(climbs)} climbs over buildings)")
     if constraints.max_images and len(ordered) > images_left:
         raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
-                            f"the plan needs {len(ordered)} images with the {climbs} climbs "
+                            f"the plan needs {len(ordered)} images with the {len(climbs)} climbs "
                             f"over buildings, over max_images {constraints.max_images}"
                             + (f" less the {flown_count(request)} taken" if request.flown else ""))
     _check_leg_lengths(ordered, request)
     with stages("scoring"):
-        values, triangulated = _scored(context, request, ordered, progress)
+        values, triangulated = _scored(context, request, ordered, progress, scored)
     if triangulated == 0:
         raise PlanningError(PlanningErrorCode.NO_FEASIBLE_PLAN,
                             f"the plan's {len(ordered)} images see no sample point from two views, "
@@ -734,7 +794,7 @@ def plan_acquisition(context: PlanningContext, request: PlanRequest,
                             + (f" (max_images {constraints.max_images})" if constraints.max_images else ""))
     result = PlanResult(ordered, path, length, flight_time, len(proposal),
                         int(len(proposal) - report.ok.sum()) + unreachable,
-                        time.perf_counter() - started, climbs, values, progress.points_scored,
+                        time.perf_counter() - started, len(climbs), values, progress.points_scored,
                         None if triangulated is None else triangulated / len(context.samples),
                         stages.seconds)
     progress.report(progress.last_iteration + 1, len(ordered), result.mean_reconstructability,
@@ -765,16 +825,18 @@ def score_views(context: PlanningContext, request: PlanRequest, views: ViewSet,
     return _scored(context, request, views, progress)[0]
 
 
-def _scored(context: PlanningContext, request: PlanRequest, views: ViewSet,
-            progress: Progress) -> tuple[np.ndarray | None, int | None]:
+def _scored(context: PlanningContext, request: PlanRequest, views: ViewSet, progress: Progress,
+            evaluator: IncrementalEvaluator | None = None) -> tuple[np.ndarray | None, int | None]:
     """:func:`score_views`, and how many sample points two or more of the views see (the
-    least a point needs to be triangulated); (None, None) without samples."""
+    least a point needs to be triangulated); (None, None) without samples. ``evaluator``:
+    one that holds the flown views and ``views`` already (a trim's), used as it is."""
     if context.samples is None or len(context.samples) == 0:
         return None, None
     progress.check_canceled()
-    evaluator = context.evaluator(request.predictor, request.camera, progress.check_canceled)
-    try:
-        evaluator.add(poses_of(request.flown) + poses_of(views))
-    except PredictionError as error:
-        raise PlanningError(PlanningErrorCode.PREDICTOR_FAILED, error.message) from None
+    if evaluator is None:
+        evaluator = context.evaluator(request.predictor, request.camera, progress.check_canceled)
+        try:
+            evaluator.add(poses_of(request.flown) + poses_of(views))
+        except PredictionError as error:
+            raise PlanningError(PlanningErrorCode.PREDICTOR_FAILED, error.message) from None
     return evaluator.values.copy(), int(np.count_nonzero(evaluator.views_per_point() >= 2))

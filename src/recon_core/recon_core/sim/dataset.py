@@ -406,10 +406,12 @@ def depth_path(image: Path) -> Path:
 
 
 def save_depth(path: Path, depth: np.ndarray) -> None:
-    """True z-depth (m along the optical axis) as float16, 0 where the ray meets nothing: exact
-    pixel correspondences between images for the image-feature network (6 cm steps at 100 m,
-    a fraction of a pixel at these resolutions)."""
-    stored = np.where(np.isfinite(depth), depth, 0.0).astype(np.float16)
+    """True z-depth (m along the optical axis) as float16, 0 where the ray meets nothing or
+    meets it beyond float16's range (65 km, e.g. a ray along a ground plane to the horizon):
+    exact pixel correspondences between images for the image-feature network (6 cm steps at
+    100 m, a fraction of a pixel at these resolutions)."""
+    near = np.isfinite(depth) & (depth <= np.finfo(np.float16).max)
+    stored = np.where(near, depth, 0.0).astype(np.float16)
     partial = path.with_suffix(".partial.npz")
     np.savez_compressed(partial, depth=stored)
     partial.rename(path)
