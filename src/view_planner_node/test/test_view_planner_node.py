@@ -17,7 +17,7 @@ from view_planner_node.node import ViewPlannerNode, fill_stage_times
 
 from recon_core.msgconv import fill_mesh
 from recon_interfaces.action import PlanAcquisition, ReplanMission
-from recon_interfaces.msg import ProxyMesh
+from recon_interfaces.msg import ProxyMesh, ViewpointArray
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -66,7 +66,8 @@ def wait_until(held, timeout_s: float = 20.0):
 
 
 @pytest.fixture(scope="module")
-def graph():
+def planner_graph():
+    """The module's view_planner with a proxy: (its client node, action client of ~/plan)."""
     with running_planner("sample_spacing:=5.0") as (planner, client, action):
         mesh = trimesh.util.concatenate([
             trimesh.creation.box((80, 80, 1)).apply_translation([0, 0, 0.5]),
@@ -74,7 +75,12 @@ def graph():
         publisher = client.create_publisher(ProxyMesh, "/proxy/mesh", LATCHED)
         publisher.publish(fill_mesh(ProxyMesh(), mesh))
         wait_until(lambda: planner.planning_context is not None)  # the proxy reached the planner
-        yield action
+        yield client, action
+
+
+@pytest.fixture(scope="module")
+def graph(planner_graph):
+    return planner_graph[1]
 
 
 def send(action, goal, cancel_after_s=None, timeout_s=120.0):
@@ -232,6 +238,33 @@ def test_the_bridges_limits_reach_every_request():
         request = planner.request_from_goal(goal("smith2018"))
         assert not request.constraints.above_ground and request.max_leg_m == 500.0
         assert not request.grid.follow_terrain
+
+
+def test_a_replan_of_a_planned_mission_answers_with_its_stage_seconds(planner_graph):
+    """~/replan on a mission ~/plan made, five photos taken: the new rest comes with where
+    its time went, each stage inside the total."""
+    client, action = planner_graph
+    planned, _, _ = send(action, goal("iterative", max_images=20, parameters_yaml=(
+        "{max_iterations: 2, points_per_iteration: 10, adjust_evaluations: 4}")))
+    assert planned.error_code == 0, planned.message
+    viewpoints = planned.viewpoints
+    flown = ViewpointArray(positions=viewpoints.positions[:15], orientations=viewpoints.orientations[:20],
+                           camera=viewpoints.camera)
+    remaining = ViewpointArray(positions=viewpoints.positions[15:], orientations=viewpoints.orientations[20:],
+                               camera=viewpoints.camera)
+    sent = ReplanMission.Goal(flown=flown, remaining=remaining, time_limit_s=5.0)
+    sent.start.x, sent.start.y, sent.start.z = (float(v) for v in viewpoints.positions[12:15])
+    replan = ActionClient(client, ReplanMission, "/view_planner/replan")
+    try:
+        assert replan.wait_for_server(timeout_sec=10.0)
+        result, _, _ = send(replan, sent)
+    finally:
+        replan.destroy()
+    assert result.error_code == ReplanMission.Result.OK, result.message
+    stages = (result.search_time_s, result.tour_time_s, result.trim_time_s, result.scoring_time_s)
+    assert result.tour_time_s > 0 and result.scoring_time_s > 0 and min(stages) >= 0, stages
+    assert sum(stages) <= result.planning_time_s + 1e-3
+    assert len(result.viewpoints.positions) // 3 <= 20 - 5  # the budget less the photos taken
 
 
 def test_both_planning_results_carry_the_stage_seconds():
