@@ -4,6 +4,7 @@
     .venv/bin/python bench/run_bench.py planners    # only the visibility and planner sections
     .venv/bin/python bench/run_bench.py learned     # only the learned predictor and the service
     .venv/bin/python bench/run_bench.py goal        # only the 300 m iterative + learned planning
+    .venv/bin/python bench/run_bench.py core        # only Smith, oblique planning, upload, simulation
 
 Scene: the bundled Den Haag model cropped to a 300 m block. Views: a nadir + 4-oblique grid.
 """
@@ -116,18 +117,10 @@ def bench_visibility(scene, camera: CameraModel, caster: RayCaster, config: Visi
     }
 
 
-def main() -> None:
-    scene = load_scene(DEN_HAAG, crop_size=300.0)
-    camera = CameraModel.from_hfov(800, 600, 70.0)
-    caster = RayCaster(scene.mesh)
-    config = VisibilityConfig(max_range=120.0)
-    results = {"machine": machine(),
-               "scene": f"Den Haag, 300 m block, {len(scene.mesh.faces)} faces"}
-
-    # 1. Visibility: our batched pipeline vs raw embreex on exactly the same occlusion rays.
-    results["visibility"] = bench_visibility(scene, camera, caster, config)
-    samples = sample_surface(scene.mesh, 2.0, seed=0)
-
+def core_sections(results: dict, scene, camera: CameraModel, caster: RayCaster,
+                  config: VisibilityConfig, samples) -> None:
+    """Sections 2-5 of main(): the Smith heuristic, oblique planning, the MAVLink upload and
+    the simulation lab, on main()'s block and its sample points."""
     # 2. Smith heuristic at 20k points x 200 views.
     rng = np.random.default_rng(0)
     pick = rng.choice(len(samples), 20_000, replace=False)
@@ -170,6 +163,20 @@ def main() -> None:
 
     # 5. Simulation lab: rendering alone, then one flight through the whole chain.
     results["simulation"] = bench_simulation()
+
+
+def main() -> None:
+    scene = load_scene(DEN_HAAG, crop_size=300.0)
+    camera = CameraModel.from_hfov(800, 600, 70.0)
+    caster = RayCaster(scene.mesh)
+    config = VisibilityConfig(max_range=120.0)
+    results = {"machine": machine(),
+               "scene": f"Den Haag, 300 m block, {len(scene.mesh.faces)} faces"}
+
+    # 1. Visibility: our batched pipeline vs raw embreex on exactly the same occlusion rays.
+    results["visibility"] = bench_visibility(scene, camera, caster, config)
+    samples = sample_surface(scene.mesh, 2.0, seed=0)
+    core_sections(results, scene, camera, caster, config, samples)
 
     # 6. Learned predictor throughput (fp32, bf16) beside matmul and smith, same run.
     bench_learned.run(results)
@@ -225,6 +232,22 @@ def only_learned() -> None:
     print(f"wrote the learned predictor and service sections of {out}")
 
 
+def only_core() -> None:
+    """``run_bench.py core``: rerun the Smith, oblique-planning, upload and simulation sections
+    alone and update them in results.json (with the machine they ran on), keeping the others."""
+    out = REPO / "bench" / "results.json"
+    results = json.loads(out.read_text()) if out.exists() else {}
+    results["machine"] = machine()
+    scene = load_scene(DEN_HAAG, crop_size=300.0)
+    results["scene"] = f"Den Haag, 300 m block, {len(scene.mesh.faces)} faces"
+    core_sections(results, scene, CameraModel.from_hfov(800, 600, 70.0), RayCaster(scene.mesh),
+                  VisibilityConfig(max_range=120.0), sample_surface(scene.mesh, 2.0, seed=0))
+    out.write_text(json.dumps(results, indent=2))
+    print(json.dumps({k: results[k] for k in ("smith", "oblique_planning", "mission_upload", "simulation")},
+                     indent=2))
+    print(f"wrote the smith, oblique_planning, mission_upload and simulation sections of {out}")
+
+
 def only_visibility() -> None:
     """``run_bench.py visibility``: rerun the visibility section alone (seconds) and update it
     in results.json, keeping the others."""
@@ -251,7 +274,7 @@ if __name__ == "__main__":
     import sys
 
     sections = {"planners": only_planners, "learned": only_learned, "goal": only_goal,
-                "visibility": only_visibility}
+                "visibility": only_visibility, "core": only_core}
     if sys.argv[1:] and sys.argv[1] not in sections:
         sys.exit(f"usage: run_bench.py [{' | '.join(sections)}]")
     sections[sys.argv[1]]() if sys.argv[1:] else main()

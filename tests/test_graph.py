@@ -347,7 +347,8 @@ def test_plan_predict_and_fly_every_photo_position(graph, planned):
     # telemetry trails by seconds): on a leg's inside, more than 1 m from either end, its
     # heading is the leg's end's. That catches an offset yaw; not a mirrored one (ENU/NED),
     # as the legs between this grid's stations all head North (its views at one station,
-    # heading 0, 90, 180 and 270, are too short-lived for the 10 Hz telemetry to order them).
+    # heading 0, 90, 180 and 270, are too short-lived for the 10 Hz telemetry to order them):
+    # a mirror is test_frames.py's to catch (MAVLink yaw 90 is a nose pointing East).
     where = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z] for m in poses])
     checked = 0
     for leg, (start, end) in enumerate(zip(views.positions[:-1], views.positions[1:])):
