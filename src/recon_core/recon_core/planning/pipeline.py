@@ -638,9 +638,9 @@ def _trim(views: ViewSet, keep: int, context: PlanningContext, request: PlanRequ
 
 
 def _likely_redundant(evaluator: IncrementalEvaluator, slots: np.ndarray) -> list[int]:
-    """``slots``, likeliest to go without loss first: by the fewest views that see one of
-    the view's points (a point seen twice needs both), then by the mean over its points; a
-    view that sees nothing first."""
+    """``slots``, likeliest to go without loss first: a view that sees nothing, then by how
+    many views see the view's least-seen point, most first (a point seen by two views needs
+    both), then by how many see its points on average."""
     per_point = evaluator.views_per_point()
     counts = [per_point[evaluator.seen_by(slot)] for slot in slots]
     weakest = np.array([c.min() if len(c) else np.inf for c in counts])
