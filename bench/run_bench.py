@@ -15,6 +15,7 @@ import json
 import os
 import platform
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import bench_learned
@@ -37,6 +38,37 @@ from recon_core.planning.oblique import ObliqueGridConfig
 from recon_core.prediction.heuristics import smith_reconstructability
 
 REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "bench" / "results.json"
+
+
+@dataclass(frozen=True)
+class BlockCase:
+    """The case every section of main() runs on, and so each section rerun alone: the bundled
+    Den Haag model cropped to a 300 m block, an 800 x 600 camera, a 120 m visibility range."""
+
+    scene: object
+    camera: CameraModel
+    caster: RayCaster
+    config: VisibilityConfig
+
+    @property
+    def description(self) -> str:
+        return f"Den Haag, 300 m block, {len(self.scene.mesh.faces)} faces"
+
+
+def block_case() -> BlockCase:
+    scene = load_scene(DEN_HAAG, crop_size=300.0)
+    return BlockCase(scene, CameraModel.from_hfov(800, 600, 70.0), RayCaster(scene.mesh),
+                     VisibilityConfig(max_range=120.0))
+
+
+def read_results() -> dict:
+    """results.json as it is, so that a section rerun alone keeps the others."""
+    return json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+
+
+def write_results(results: dict) -> None:
+    RESULTS.write_text(json.dumps(results, indent=2))
 
 
 def machine() -> dict:
@@ -92,9 +124,10 @@ def bench_simulation() -> dict:
     }
 
 
-def bench_visibility(scene, camera: CameraModel, caster: RayCaster, config: VisibilityConfig) -> dict:
+def bench_visibility(case: BlockCase) -> dict:
     """Our batched visibility pipeline vs raw embreex on exactly the same occlusion rays."""
-    samples = sample_surface(scene.mesh, 2.0, seed=0)
+    camera, caster, config = case.camera, case.caster, case.config
+    samples = sample_surface(case.scene.mesh, 2.0, seed=0)
     views = grid_views(30.0, 60.0, 150.0, camera)
     visibility = compute_visibility(samples.positions, samples.normals, views, caster, config)
     ours = best_of(lambda: compute_visibility(samples.positions, samples.normals, views, caster,
@@ -117,10 +150,11 @@ def bench_visibility(scene, camera: CameraModel, caster: RayCaster, config: Visi
     }
 
 
-def core_sections(results: dict, scene, camera: CameraModel, caster: RayCaster,
-                  config: VisibilityConfig, samples) -> None:
+def core_sections(results: dict, case: BlockCase) -> None:
     """Sections 2-5 of main(): the Smith heuristic, oblique planning, the MAVLink upload and
-    the simulation lab, on main()'s block and its sample points."""
+    the simulation lab, on the block and its sample points."""
+    scene, camera, caster, config = case.scene, case.camera, case.caster, case.config
+    samples = sample_surface(scene.mesh, 2.0, seed=0)
     # 2. Smith heuristic at 20k points x 200 views.
     rng = np.random.default_rng(0)
     pick = rng.choice(len(samples), 20_000, replace=False)
@@ -166,17 +200,12 @@ def core_sections(results: dict, scene, camera: CameraModel, caster: RayCaster,
 
 
 def main() -> None:
-    scene = load_scene(DEN_HAAG, crop_size=300.0)
-    camera = CameraModel.from_hfov(800, 600, 70.0)
-    caster = RayCaster(scene.mesh)
-    config = VisibilityConfig(max_range=120.0)
-    results = {"machine": machine(),
-               "scene": f"Den Haag, 300 m block, {len(scene.mesh.faces)} faces"}
+    case = block_case()
+    results = {"machine": machine(), "scene": case.description}
 
     # 1. Visibility: our batched pipeline vs raw embreex on exactly the same occlusion rays.
-    results["visibility"] = bench_visibility(scene, camera, caster, config)
-    samples = sample_surface(scene.mesh, 2.0, seed=0)
-    core_sections(results, scene, camera, caster, config, samples)
+    results["visibility"] = bench_visibility(case)
+    core_sections(results, case)
 
     # 6. Learned predictor throughput (fp32, bf16) beside matmul and smith, same run.
     bench_learned.run(results)
@@ -187,87 +216,73 @@ def main() -> None:
     # 8. Planners: wall time per block size, incremental vs from-scratch evaluations.
     bench_planners.run(results)
 
-    out = REPO / "bench" / "results.json"
-    out.write_text(json.dumps(results, indent=2))
+    write_results(results)
     print(json.dumps(results, indent=2))
-    print(f"wrote {out}")
+    print(f"wrote {RESULTS}")
 
 
 def visibility_section(results: dict) -> None:
-    """results["visibility"] on main()'s case (the 300 m block, its camera and range) and the
-    machine it ran on, for the sections that rerun it alone."""
+    """results["visibility"] and the machine it ran on, for the sections that rerun it alone."""
     results["visibility_machine"] = machine()
-    scene = load_scene(DEN_HAAG, crop_size=300.0)
-    results["visibility"] = bench_visibility(scene, CameraModel.from_hfov(800, 600, 70.0),
-                                             RayCaster(scene.mesh), VisibilityConfig(max_range=120.0))
+    results["visibility"] = bench_visibility(block_case())
 
 
 def only_planners() -> None:
     """``run_bench.py planners``: rerun the visibility and planner sections alone and update
     them in results.json, keeping the other sections."""
-    out = REPO / "bench" / "results.json"
-    results = json.loads(out.read_text()) if out.exists() else {"machine": machine()}
+    results = read_results() or {"machine": machine()}
     results.pop("planners", None)
     results["planners_machine"] = machine()
     visibility_section(results)
-
-    def save(partial: dict) -> None:
-        out.write_text(json.dumps(partial, indent=2))
-
-    save(results)
-    bench_planners.run(results, save=save)
-    print(f"wrote the visibility and planners sections of {out}")
+    write_results(results)
+    bench_planners.run(results, save=write_results)
+    print(f"wrote the visibility and planners sections of {RESULTS}")
 
 
 def only_learned() -> None:
     """``run_bench.py learned``: rerun the learned predictor and service sections alone and
     update them in results.json, keeping the other sections."""
-    out = REPO / "bench" / "results.json"
-    results = json.loads(out.read_text()) if out.exists() else {}
+    results = read_results()
     results["learned_machine"] = machine()
     bench_learned.run(results)
     bench_service.run(results)
-    out.write_text(json.dumps(results, indent=2))
+    write_results(results)
     print(json.dumps({k: results[k] for k in ("learned_predictor", "prediction_service")}, indent=2))
-    print(f"wrote the learned predictor and service sections of {out}")
+    print(f"wrote the learned predictor and service sections of {RESULTS}")
 
 
 def only_core() -> None:
     """``run_bench.py core``: rerun the Smith, oblique-planning, upload and simulation sections
     alone and update them in results.json (with the machine they ran on), keeping the others."""
-    out = REPO / "bench" / "results.json"
-    results = json.loads(out.read_text()) if out.exists() else {}
+    results = read_results()
     results["machine"] = machine()
-    scene = load_scene(DEN_HAAG, crop_size=300.0)
-    results["scene"] = f"Den Haag, 300 m block, {len(scene.mesh.faces)} faces"
-    core_sections(results, scene, CameraModel.from_hfov(800, 600, 70.0), RayCaster(scene.mesh),
-                  VisibilityConfig(max_range=120.0), sample_surface(scene.mesh, 2.0, seed=0))
-    out.write_text(json.dumps(results, indent=2))
+    case = block_case()
+    results["scene"] = case.description
+    core_sections(results, case)
+    write_results(results)
     print(json.dumps({k: results[k] for k in ("smith", "oblique_planning", "mission_upload", "simulation")},
                      indent=2))
-    print(f"wrote the smith, oblique_planning, mission_upload and simulation sections of {out}")
+    print(f"wrote the smith, oblique_planning, mission_upload and simulation sections of {RESULTS}")
 
 
 def only_visibility() -> None:
     """``run_bench.py visibility``: rerun the visibility section alone (seconds) and update it
     in results.json, keeping the others."""
-    out = REPO / "bench" / "results.json"
-    results = json.loads(out.read_text()) if out.exists() else {}
+    results = read_results()
     visibility_section(results)
-    out.write_text(json.dumps(results, indent=2))
+    write_results(results)
     print(json.dumps(results["visibility"], indent=2))
-    print(f"wrote the visibility section of {out}")
+    print(f"wrote the visibility section of {RESULTS}")
 
 
 def only_goal() -> None:
     """``run_bench.py goal``: plan the 300 m block with iterative + learned alone (the issue's
     10-minute goal) and update that section of results.json, keeping the others."""
-    out = REPO / "bench" / "results.json"
-    results = json.loads(out.read_text()) if out.exists() else {}
+    results = read_results()
     results["planner_goal_machine"] = machine()
     print(json.dumps(bench_planners.run_goal(results), indent=2))
-    out.write_text(json.dumps(results, indent=2))
-    print(f"wrote the planner_goal section of {out}")
+    write_results(results)
+    print(f"wrote the planner_goal section of {RESULTS}")
 
 
 if __name__ == "__main__":
