@@ -421,7 +421,7 @@ def cmd_eval_planner(args: argparse.Namespace) -> int:
         planners=tuple(args.planners), predictors=tuple(args.predictors), max_images=args.max_images,
         altitude=args.altitude, grid_overlap=args.grid_overlap, planning_time_s=args.time_limit,
         planning_work_points=args.work_limit, planner_parameters=planner_assignments(args.param),
-        weights=str(args.weights or ""))
+        weights=str(args.weights or ""), repeat_flights=args.repeat_flights)
     config.sim.image_width, config.sim.image_height = args.image_width, args.image_height
     report = evaluate_planners(config, args.out)
     for run in report["runs"]:
@@ -431,7 +431,9 @@ def cmd_eval_planner(args: argparse.Namespace) -> int:
             continue
         print(f"{run['planner']:10s} {run['predictor']:14s} {run['images']:5d} images flown "
               f"({run['unsafe_views']} unsafe views left out, {run['unsafe_legs']} unsafe legs)  "
-              f"P {run['precision']:.3f}  R {run['recall']:.3f}  F {run['f_score']:.3f}")
+              f"P {run['precision']:.3f}  R {run['recall']:.3f}  F {run['f_score']:.3f}"
+              + (f"  (F over {spread['flights']} flights {spread['mean']:.3f} +- {spread['std']:.3f})"
+                 if (spread := run.get("f_score_spread")) else ""))
     print(f"-> {args.out / 'eval.json'}, {args.out / 'report.md'}, "
           f"{args.out / 'completeness_maps.png'}, {args.out / 'accuracy_maps.png'}")
     return NO_PLAN_STATUS if any("error" in run for run in report["runs"]) else 0
@@ -659,6 +661,9 @@ def build_parser() -> argparse.ArgumentParser:
     eval_planner.add_argument("--weights", type=Path, default=None,
                               help="learned's weights (default: the shipped ones), e.g. a retrained "
                                    "candidate; recorded by hash in the table's settings")
+    eval_planner.add_argument("--repeat-flights", type=int, default=0, metavar="N",
+                              help="fly each plan N more times with fresh noise (repeats/) and "
+                                   "report the spread of its F-score; a finished table can be given them")
     eval_planner.add_argument("--image-width", type=int, default=640)
     eval_planner.add_argument("--image-height", type=int, default=480)
     eval_planner.add_argument("--param", action="append", default=[], metavar="PLANNER.NAME=VALUE",

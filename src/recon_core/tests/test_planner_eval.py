@@ -5,6 +5,7 @@ import json
 import subprocess
 import sys
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
@@ -12,6 +13,7 @@ import trimesh
 from recon_core.errors import PlanningError
 from recon_core.geometry.camera import CameraModel, ViewSet
 from recon_core.geometry.frames import gimbal_to_optical
+from recon_core.geometry.views_io import load_views
 from recon_core.planning.constraints import FlightConstraints, SafetyChecker
 from recon_core.sim import planner_eval
 from recon_core.sim.dataset import SceneSpec
@@ -92,6 +94,8 @@ def test_bad_requests_are_refused_before_any_work(tmp_path):
         planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), planning_time_s=-1.0)
     with pytest.raises(ValueError, match="grid overlap"):
         planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), grid_overlap=1.0)
+    with pytest.raises(ValueError, match="repeat_flights"):
+        planner_eval.PlannerEvalConfig(SceneSpec("x", "residential"), repeat_flights=-1)
     with pytest.raises(ValueError, match="neither a CityJSON file"):
         planner_eval.scene_spec("volcano_1")
     with pytest.raises(PlanningError, match="does not run"):
@@ -193,6 +197,39 @@ def test_two_planners_flown_scored_and_resumed(tmp_path):
     assert resumed["flight_time_s"] == pytest.approx(flown_time)
     assert resumed["path_length_m"] == pytest.approx(flown_length)
     assert resumed["planned_flight_time_s"] == flown_time + 100.0
+
+
+def test_a_finished_table_flies_its_plans_again_with_fresh_noise(tmp_path):
+    """repeat_flights: the same views flown again, with other pose and image noise, scored for
+    real, their spread in eval.json and report.md; given to a finished table, not refused."""
+    config = planner_eval.PlannerEvalConfig(
+        planner_eval.scene_spec("residential_0", size_m=60.0), proxy="box",
+        planners=("smith2018",), max_images=12, altitude=40.0)
+    config.sim = dataclasses.replace(config.sim, image_width=320, image_height=240)
+    assert "repeats" not in planner_eval.evaluate_planners(config, tmp_path)["runs"][0]
+    config.repeat_flights = 1
+    report = planner_eval.evaluate_planners(config, tmp_path)
+    run = report["runs"][0]
+    (repeat,) = run["repeats"]
+    first, again = tmp_path / "runs" / "smith2018__smith", tmp_path / "repeats" / "smith2018__smith__repeat1"
+    np.testing.assert_array_equal(load_views(again / "views.json").positions,
+                                  load_views(first / "views.json").positions)
+    assert not np.allclose(load_views(again / "recorded.json").positions,
+                           load_views(first / "recorded.json").positions)
+    assert not np.array_equal(cv2.imread(str(again / "images" / "00000.png")),
+                              cv2.imread(str(first / "images" / "00000.png")))
+    with np.load(again / "truth.npz") as truth:
+        recall = np.mean(truth["completeness"] <= report["threshold_m"])
+    assert np.isclose(repeat["recall"], recall) and repeat["f_score"] > 0.1
+    assert repeat["images"] == run["images"]
+    assert run["f_score_spread"]["flights"] == 2
+    assert run["f_score_spread"]["mean"] == pytest.approx((run["f_score"] + repeat["f_score"]) / 2)
+    assert run["f_score_spread"]["std"] == pytest.approx(abs(run["f_score"] - repeat["f_score"]) / 2 ** 0.5)
+    table = (tmp_path / "report.md").read_text()
+    assert f"| smith2018 | smith | {run['f_score']:.3f}, {repeat['f_score']:.3f} |" in table
+    stamp = (again / "result.json").stat().st_mtime_ns
+    assert planner_eval.evaluate_planners(config, tmp_path) == report  # resumed: nothing re-flown
+    assert (again / "result.json").stat().st_mtime_ns == stamp
 
 
 @pytest.mark.slow

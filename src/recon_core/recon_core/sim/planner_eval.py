@@ -17,6 +17,11 @@ and the others go on; it is tried again by a rerun.
 ``out/settings.json`` records what the runs depend on (the whole configuration but the lists
 of planners and predictors, and the shipped learned weights' hashes): a rerun with other
 settings or other weights is refused, instead of mixing old runs into a new table.
+
+With ``repeat_flights`` each plan is flown again in ``out/repeats/<run>__repeat<k>/``: the
+same views over the same scene, with fresh pose and image noise and another reconstruction
+seed, which measures how much a flight's score varies by chance alone, the yardstick for the
+differences between the table's rows.
 """
 
 from __future__ import annotations
@@ -106,6 +111,10 @@ class PlannerEvalConfig:
     planner_parameters: dict[str, dict] = field(default_factory=dict)
     """Parameters per planner name, e.g. ``{"smith2018": {"max_sweeps": 0}}``, on top of the
     time limit; validated by the planner like any request's."""
+    repeat_flights: int = 0
+    """Fly each plan this many more times (fresh pose and image noise, another reconstruction
+    seed; the same views, scene and textures) and report the spread of its scores. The runs do
+    not depend on it, so a finished table can be given repeats."""
 
     def __post_init__(self):
         """Bad names and parameters get the codes a planning goal would (PlanningError); the
@@ -127,6 +136,8 @@ class PlannerEvalConfig:
             raise ValueError(f"the planning time limit must be >= 0, not {self.planning_time_s}")
         if self.planning_work_points < 0:
             raise ValueError(f"the planning work limit must be >= 0, not {self.planning_work_points}")
+        if self.repeat_flights < 0:
+            raise ValueError(f"repeat_flights must be >= 0, not {self.repeat_flights}")
         if not 0.0 <= self.grid_overlap < 1.0:
             raise ValueError(f"grid overlap must be in [0, 1), not {self.grid_overlap}")
         if not self.planners or not self.predictors:
@@ -361,15 +372,58 @@ def score_flight(directory: Path, scene, truth_samples: np.ndarray, sim: SimConf
             "georeferencing": alignment.as_dict(), "gsd_m": flight_gsd(views, scene.ground_z)}
 
 
+REPEAT_FIELDS = ("images", "registered_images", "f_score", "precision", "recall")
+
+
+def repeat_flight(out: Path, config: PlannerEvalConfig, scene, truth_samples: np.ndarray,
+                  run: dict, repeat: int) -> dict:
+    """Fly ``run``'s plan again as flight number ``repeat`` (>= 1) and score it: its views
+    (runs/<name>/views.json) over the same scene, with the pose noise and image noise of a
+    flight of another name, and the reconstruction seeded ``repeat`` further on. Resumes like a
+    run (its result.json)."""
+    name = f"{run['planner']}__{run['predictor']}"
+    directory = out / "repeats" / f"{name}__repeat{repeat}"
+    result_path = directory / "result.json"
+    if result_path.exists():
+        return json.loads(result_path.read_text())
+    views = load_views(out / "runs" / name / "views.json")
+    directory.mkdir(parents=True, exist_ok=True)
+    save_views(directory / "recorded.json", recorded_poses(views, scene.name, directory.name, config.sim),
+               kind="recorded", pose_noise=config.sim.pose_noise)
+    save_views(directory / "views.json", views, kind="true", planner=run["planner"],
+               predictor=run["predictor"], repeat_of=name)
+    reconstruction = config.sim.reconstruction
+    sim = dataclasses.replace(config.sim, reconstruction=dataclasses.replace(
+        reconstruction, seed=reconstruction.seed + repeat))
+    score = score_flight(directory, scene, truth_samples, sim, config.threshold)
+    result = {"repeat": repeat, **{key: score[key] for key in REPEAT_FIELDS},
+              "georeferencing_offset_m": score["georeferencing"]["offset_norm_m"]}
+    partial = result_path.with_suffix(".partial.json")
+    partial.write_text(json.dumps(result, indent=1))
+    partial.rename(result_path)
+    log.info("%s, flight %d: F %.3f (P %.3f, R %.3f)", name, repeat, result["f_score"],
+             result["precision"], result["recall"])
+    return result
+
+
+def spread(values: list[float]) -> dict:
+    """Mean, sample standard deviation (ddof 1; 0 for one value), min and max."""
+    values = np.asarray(values, dtype=float)
+    return {"flights": len(values), "mean": float(values.mean()),
+            "std": float(values.std(ddof=1)) if len(values) > 1 else 0.0,
+            "min": float(values.min()), "max": float(values.max())}
+
+
 def run_settings(config: PlannerEvalConfig) -> dict:
     """What a table's runs depend on: the configuration less its planner and predictor lists
-    (a rerun may add some), each planner's parameters under its name, and the sha256 of the
-    shipped weights each learned predictor of the run loads."""
+    (a rerun may add some) and its repeated flights, each planner's parameters under its name,
+    and the sha256 of the shipped weights each learned predictor of the run loads."""
     from recon_core.prediction.models import SHIPPED_IMAGE_WEIGHTS, SHIPPED_WEIGHTS
 
     settings = json.loads(json.dumps(dataclasses.asdict(config), default=str))
     settings.pop("planners")
     settings.pop("predictors")
+    settings.pop("repeat_flights")
     settings["planner_parameters"] = {planner: config.planner_parameters.get(planner, {})
                                       for planner in config.planners}
     spatial = Path(config.weights) if config.weights else SHIPPED_WEIGHTS
@@ -428,6 +482,11 @@ def evaluate_planners(config: PlannerEvalConfig, out: Path) -> dict:
         for predictor in (config.predictors[:1] if planner == "oblique" else config.predictors):
             runs.append(run_one(out, config, scene, proxy, truth_samples, planner, predictor,
                                 preflight))
+    for run in runs:
+        if config.repeat_flights and "error" not in run:
+            run["repeats"] = [repeat_flight(out, config, scene, truth_samples, run, repeat)
+                              for repeat in range(1, config.repeat_flights + 1)]
+            run["f_score_spread"] = spread([run["f_score"]] + [r["f_score"] for r in run["repeats"]])
     report = {"scene": config.scene.name, "proxy": config.proxy, "threshold_m": config.threshold,
               "runs": runs}
     scored = [run for run in runs if "error" not in run]
@@ -481,6 +540,24 @@ def report_markdown(report: dict) -> str:
                      f"{run['planning_time_s']:.0f} | "
                      f"{accuracy} | {completeness} | {run['precision']:.3f} | {run['recall']:.3f} | "
                      f"{run['f_score']:.3f} | {100 * run['georeferencing']['offset_norm_m']:.1f} |")
+    repeated = [run for run in report["runs"] if run.get("repeats")]
+    if repeated:
+        lines += ["", "## The same plans flown again",
+                  "",
+                  "Each plan flown again with fresh pose and image noise and another reconstruction "
+                  "seed (the same views, scene and textures): how much a row's score varies by "
+                  "chance alone. Standard deviation over the flights, the table's first.",
+                  "",
+                  "| planner | predictor | F-score of each flight | mean | std | registered images "
+                  "| recall of each flight |",
+                  "|---|---|---|---|---|---|---|"]
+        for run in repeated:
+            flights = [run] + run["repeats"]
+            lines.append(f"| {run['planner']} | {run['predictor']} | "
+                         + ", ".join(f"{f['f_score']:.3f}" for f in flights)
+                         + f" | {run['f_score_spread']['mean']:.3f} | {run['f_score_spread']['std']:.3f} | "
+                         + ", ".join(str(f["registered_images"]) for f in flights) + " | "
+                         + ", ".join(f"{f['recall']:.3f}" for f in flights) + " |")
     return "\n".join(lines) + "\n"
 
 
