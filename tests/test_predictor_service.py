@@ -76,7 +76,12 @@ def test_proxy_samples_smith_and_visible_count(predictor):
 def test_explicit_points_and_max_range(predictor):
     call, Response, _ = predictor
     positions, quats = oblique_views()
-    # Above the roofs and below the views: the nearest view is 20-25 m away, the farthest ~80 m.
+    # Three nadir views 350 m above the points, beyond the server's default range (120 m).
+    high = ViewSet(np.array([[0.0, 0.0, 400.0], [30.0, 0.0, 400.0], [0.0, 30.0, 400.0]]),
+                   np.array([gimbal_to_optical(0, -90)] * 3), CAMERA)
+    positions = np.concatenate([positions, high.positions])
+    quats = np.concatenate([quats, high.quaternions])
+    # Above the roofs and below the grid: its nearest view is 20-25 m away, the farthest ~80 m.
     points = [[0.0, 0.0, 50.0], [5.0, 5.0, 45.0]]
     normals = [[0, 0, 1], [0, 0, 1]]
 
@@ -87,8 +92,9 @@ def test_explicit_points_and_max_range(predictor):
         assert len(result.reconstructability) == 2
         return np.asarray(result.visible_views)
 
-    far, middle, near = seen(1000.0), seen(40.0), seen(10.0)
-    assert np.all(far > middle) and np.all(middle > 0)
+    far, default, middle, near = seen(1000.0), seen(0.0), seen(40.0), seen(10.0)
+    assert list(far - default) == [3, 3]  # only a range past the default reaches the high views
+    assert np.all(default > middle) and np.all(middle > 0)
     assert list(near) == [0, 0]
 
 

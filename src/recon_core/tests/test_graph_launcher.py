@@ -79,17 +79,15 @@ def test_missing_section_defaults_to_every_node(tmp_path):
 
 
 def test_empty_parameters_section_is_not_a_crash(tmp_path):
-    """``ros__parameters:`` with nothing under it is YAML null: either the defaults or a clear
-    ValueError (which ``recon graph`` reports), never an AttributeError traceback."""
+    """``ros__parameters:`` with nothing under it is YAML null: the defaults, as for an empty
+    file, not an AttributeError traceback."""
     path = write(tmp_path, """\
         /recon_graph:
           ros__parameters:
         """)
-    try:
-        config = read_graph_config(path)
-    except ValueError:
-        return
+    config = read_graph_config(path)
     assert sorted(config.nodes) == sorted(ALL_NODES)
+    assert config.domain_id == 0 and config.localhost_only is True
 
 
 def test_non_mapping_file_is_a_clear_error(tmp_path):

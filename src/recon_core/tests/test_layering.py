@@ -21,15 +21,30 @@ ALLOWED = {
 }
 
 
-def imported_modules(path: Path) -> set[str]:
+def imported_modules(path: Path, root: Path = PACKAGE) -> set[str]:
+    """Absolute names of what the file at ``path`` (inside the package at ``root``) imports:
+    relative imports resolved, and ``from recon_core import planning`` as recon_core.planning."""
+    package = ["recon_core", *path.parent.relative_to(root).parts]
     tree = ast.parse(path.read_text(), filename=str(path))
     names = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             names.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module)
+        elif isinstance(node, ast.ImportFrom):
+            base = package[:len(package) - node.level + 1] if node.level else []
+            module = ".".join(base + ([node.module] if node.module else []))
+            names.add(module)
+            names.update(f"{module}.{alias.name}" for alias in node.names)  # may be modules
     return names
+
+
+def test_relative_and_package_imports_are_resolved(tmp_path):
+    (tmp_path / "geometry").mkdir()
+    source = tmp_path / "geometry" / "example.py"
+    source.write_text("from ..planning import tour\nfrom recon_core import flight\n"
+                      "from . import camera\nimport numpy\n")
+    names = imported_modules(source, root=tmp_path)
+    assert {"recon_core.planning", "recon_core.flight", "recon_core.geometry.camera", "numpy"} <= names
 
 
 def test_no_module_of_the_core_imports_rclpy():

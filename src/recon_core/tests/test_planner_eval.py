@@ -48,8 +48,7 @@ def test_the_climb_is_checked_from_the_true_ground_under_home():
     """The planner's home sits on the proxy's flat ground (z 0); the true ground is a slab
     whose top is 3 m higher. The vehicle takes off from that top, so its climb, checked from
     5.5 m above it, is safe; checked from 5.5 m above the proxy's ground it would pass 2.5 m
-    over the true ground. A home against a wall of the true scene still makes the climb
-    unsafe."""
+    over the true ground. A home beside a block of the true scene makes the climb unsafe."""
     ground = trimesh.creation.box((200, 200, 1)).apply_translation([0, 0, 2.5])
     wall = trimesh.creation.box((10, 10, 20)).apply_translation([0, 0, 13])
     true_scene = trimesh.util.concatenate([ground, wall])
@@ -63,8 +62,12 @@ def test_the_climb_is_checked_from_the_true_ground_under_home():
     unsafe_views, unsafe_legs = planner_eval._unsafe(checker, detour, np.array([-30.0, 60, 0]),
                                                      constraints)
     assert unsafe_views.tolist() == [False, False] and unsafe_legs == 0
-    # Home 2 m from the wall's west face (x -5): the climb beside it is unsafe.
-    assert planner_eval._unsafe(checker, views, np.array([-7.0, 0, 0]), constraints)[1] >= 1
+    # Home 2 m from the west face (x -5) of a block 9 m tall: the climb beside it is unsafe,
+    # and it alone (the legs at 20 m pass 8 m over the block).
+    low_block = trimesh.creation.box((10, 10, 9)).apply_translation([0, 0, 7.5])
+    checker = SafetyChecker(trimesh.util.concatenate([ground, low_block]))
+    assert planner_eval._unsafe(checker, detour, np.array([-7.0, 0, 0]), constraints)[1] == 1
+    assert planner_eval._unsafe(checker, detour, np.array([-12.0, 0, 0]), constraints)[1] == 0
 
 
 def test_the_flown_tour_leaves_out_the_unsafe_views():

@@ -44,8 +44,23 @@ def test_perturbed_plan_moves_views_by_the_requested_amount(scene):
     moved = make_trajectory(scene, CAMERA, TrajectorySpec("p", "perturbed", altitude=60.0, margin_m=10.0,
                                                           perturb_position_m=2.0, seed=3))
     assert abs(len(moved) - len(base)) <= 0.05 * len(base)
-    offsets = moved.positions[:, 2] - 60.0
-    assert np.std(offsets) == pytest.approx(2.0, rel=0.15)
+    # View by view against the grid it perturbs (before the safety filter, which drops some).
+    spec = TrajectorySpec("p", "perturbed", altitude=60.0, margin_m=10.0, perturb_position_m=2.0,
+                          perturb_angle_deg=5.0, seed=3)
+    grid = TRAJECTORIES["oblique"](scene, CAMERA, spec)
+    jittered = TRAJECTORIES["perturbed"](scene, CAMERA, spec)
+    assert len(grid) == len(jittered) > 100
+    np.testing.assert_allclose(np.std(jittered.positions - grid.positions, axis=0), 2.0, rtol=0.15)
+
+    def heading_and_pitch(views):
+        axes = views.optical_axes
+        return np.degrees(np.arctan2(axes[:, 0], axes[:, 1])), np.degrees(np.arcsin(axes[:, 2]))
+
+    oblique = grid.optical_axes[:, 2] > -0.99  # a nadir view has no heading
+    (h0, p0), (h1, p1) = heading_and_pitch(grid), heading_and_pitch(jittered)
+    heading_offset = (h1 - h0 + 180.0) % 360.0 - 180.0
+    assert np.std(heading_offset[oblique]) == pytest.approx(5.0, rel=0.15)
+    assert np.std((p1 - p0)[oblique]) == pytest.approx(5.0, rel=0.15)
 
 
 @pytest.mark.parametrize("kind", ["oblique", "orbit", "perturbed"])
