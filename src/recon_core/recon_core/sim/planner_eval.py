@@ -546,7 +546,8 @@ def report_markdown(report: dict) -> str:
                   "",
                   "Each plan flown again with fresh pose and image noise and another reconstruction "
                   "seed (the same views, scene and textures): how much a row's score varies by "
-                  "chance alone. Standard deviation over the flights, the table's first.",
+                  "chance alone. Mean and standard deviation over all its flights, the table's own "
+                  "(listed first) included.",
                   "",
                   "| planner | predictor | F-score of each flight | mean | std | registered images "
                   "| recall of each flight |",
