@@ -605,7 +605,7 @@ def build_parser() -> argparse.ArgumentParser:
     train_parser = commands.add_parser("train", help="train the learned predictor (both phases)")
     train_parser.add_argument("--config", required=True,
                               help='a preset (tiny, tiny_monotone, default, default_monotone, long_monotone, '
-                                   'paper; images_tiny, images_default: the image branch) or JSON '
+                                   'long_rank, paper; images_tiny, images_default: the image branch) or JSON '
                                    '{"preset": NAME, ...fields}')
     train_parser.add_argument("--dataset", type=Path, default=None, help="overrides the config's")
     train_parser.add_argument("--out", type=Path, default=None, help="overrides the config's")

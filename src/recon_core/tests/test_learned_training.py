@@ -145,6 +145,65 @@ def test_the_monotone_penalty_lowers_predictions_that_rise_with_fewer_views(trai
     assert 0.0 <= fewer < plain, (plain, fewer)
 
 
+def test_the_ranking_loss_ranks_pairs_within_a_file_and_ignores_pairs_across_files():
+    import torch
+
+    from recon_core.learning.train import rank_loss
+
+    targets = torch.tensor([0.9, 0.1, 0.5, 0.5, 0.2])
+    file_id = torch.tensor([0, 0, 1, 1, 2])  # file 1: a tie; file 2: one point alone
+    ordered = torch.tensor([2.0, -2.0, 0.0, 0.0, 0.0])
+    reversed_pair = torch.tensor([-2.0, 2.0, 0.0, 0.0, 0.0])
+    assert float(rank_loss(ordered, targets, file_id)) == pytest.approx(np.log1p(np.exp(-4.0)))
+    assert float(rank_loss(reversed_pair, targets, file_id)) == pytest.approx(np.log1p(np.exp(4.0)))
+    # The tie, the lone point and every pair across files add nothing, whatever their scores.
+    moved = ordered.clone()
+    moved[2:] = torch.tensor([5.0, -5.0, 9.0])
+    unchanged = float(rank_loss(ordered, targets, file_id))
+    assert float(rank_loss(moved, targets, file_id)) == pytest.approx(unchanged)
+    scores = torch.zeros(5, requires_grad=True)
+    rank_loss(scores, targets, file_id).backward()
+    assert scores.grad[0] < 0 < scores.grad[1]  # descent raises the better point, lowers the worse
+    assert torch.equal(scores.grad[2:], torch.zeros(3))
+    assert float(rank_loss(ordered, targets, torch.arange(5))) == 0.0  # no pair shares a file
+
+
+def test_ranking_batches_group_each_view_band_by_file():
+    """With file ids, a batch is mostly one file's points (pairs for the ranking loss), yet
+    still of similar view counts, and every point is in exactly one batch."""
+    import torch
+
+    from recon_core.learning.train import _batches
+
+    rng = np.random.default_rng(0)
+    counts = torch.from_numpy(rng.integers(1, 60, 6000))
+    file_id = torch.from_numpy(rng.integers(0, 30, 6000))
+    points = torch.randperm(6000, generator=torch.Generator().manual_seed(0))
+
+    def same_file_share(batches):
+        pairs = [(file_id[b][:, None] == file_id[b][None, :]).float().mean() for b in batches]
+        return float(np.mean(pairs))
+
+    plain = _batches(counts, points, 64, np.random.default_rng(1))
+    grouped = _batches(counts, points, 64, np.random.default_rng(1), file_id)
+    assert torch.equal(torch.sort(torch.cat(grouped)).values, torch.arange(6000))
+    assert same_file_share(plain) < 0.1 < 0.25 < same_file_share(grouped)
+    spans = [int(counts[b].max() - counts[b].min()) for b in grouped]
+    assert np.median(spans) <= 12
+
+
+def test_training_with_the_ranking_loss_learns_the_order(trained, tmp_path):
+    """TrainConfig.rank_weight, weighted far above the other losses: a sign or pairing error
+    would teach the network the reverse order."""
+    _, _, config, _ = trained
+    record = train(dataclasses.replace(config, out=str(tmp_path / "ranked"), rank_weight=5.0),
+                   command="test")
+    assert record["phases"]["phase1"]["val_spearman"] > 0.6
+    assert record["phases"]["phase2"]["val_spearman"] > 0.6
+    with pytest.raises(ValueError, match="rank_weight"):
+        train(dataclasses.replace(config, out=str(tmp_path / "bad"), rank_weight=float("nan")))
+
+
 def test_a_finished_run_resumes_without_retraining_and_extends(trained):
     dataset, run, config, record = trained
     again = train(config, command="test")

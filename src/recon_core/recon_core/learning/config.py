@@ -47,6 +47,14 @@ class TrainConfig:
     less complete, but a network trained on fixed view sets need not learn it: on the demo's
     block, the views the iterative planner added lowered the shipped network's prediction for
     47 % of the points they see (README, learned predictor); 0 = off."""
+    rank_weight: float = 0.0
+    """Weight of a pairwise ranking loss (RankNet's logistic loss) on each trained output,
+    over the pairs of points of one sample file whose normalised targets differ by more than
+    :data:`~recon_core.learning.train.RANK_MARGIN`. The evaluation scores Spearman per file
+    (scene, proxy level, trajectory), and BCE and L1 also spend the network on what differs
+    between files (an easy scene's higher rates), which no ranking within a file needs. With
+    it, batches group points of one file within each band of view counts, so that a batch
+    holds such pairs; 0 = off (and the batches as before)."""
     yaw_augmentation: bool = True
     """Rotate each point's tangent features by a random yaw: an exact rotation of the scene
     (prediction.features), so the network learns that North is arbitrary."""
@@ -103,6 +111,12 @@ def _long_monotone() -> TrainConfig:
                                phase1_epochs=12, phase2_epochs=36, max_points_per_epoch=80_000)
 
 
+def _long_rank() -> TrainConfig:
+    """``long_monotone`` with the ranking loss within sample files (TrainConfig.rank_weight):
+    the one change against it, so validation says what the loss does."""
+    return dataclasses.replace(_long_monotone(), out="out/train_long_rank", rank_weight=1.0)
+
+
 def _paper() -> TrainConfig:
     """The paper's network sizes and 30 epochs per phase: a GPU's run, days on 2 cores."""
     return TrainConfig(out="out/train_paper")
@@ -128,7 +142,8 @@ def _images_tiny():
 PRESETS: dict[str, Callable[[], object]] = {"tiny": _tiny, "tiny_monotone": _tiny_monotone,
                                             "default": _default,
                                             "default_monotone": _default_monotone,
-                                            "long_monotone": _long_monotone, "paper": _paper,
+                                            "long_monotone": _long_monotone,
+                                            "long_rank": _long_rank, "paper": _paper,
                                             "images_tiny": _images_tiny,
                                             "images_default": _images_default}
 """The spatial network's runs (TrainConfig) and the image branch's (ImageTrainConfig)."""

@@ -120,12 +120,47 @@ def _normalised_targets(table: PointTable, scales: dict[str, TargetScale]) -> to
 
 
 def _batches(counts: torch.Tensor, points: torch.Tensor, batch_size: int,
-             rng: np.random.Generator) -> list[torch.Tensor]:
-    """Shuffled batches of points of similar view counts (little padding)."""
+             rng: np.random.Generator, file_id: torch.Tensor | None = None) -> list[torch.Tensor]:
+    """Shuffled batches of points of similar view counts (little padding). With ``file_id``
+    (TrainConfig.rank_weight), the points of each band of 8 view counts are grouped by sample
+    file, so a batch holds many pairs of one file for the ranking loss."""
     jitter = rng.uniform(0, 4, size=len(points))
-    order = points[np.argsort(counts[points].numpy() + jitter, kind="stable")]
+    key = counts[points].numpy() + jitter
+    if file_id is None:
+        order = points[np.argsort(key, kind="stable")]
+    else:
+        order = points[np.lexsort((key, file_id[points].numpy(), np.floor(key / 8)))]
     batches = list(torch.split(order, batch_size))
     return [batches[i] for i in rng.permutation(len(batches))]
+
+
+RANK_MARGIN = 0.05
+"""Normalised-target difference below which a pair is not ranked (TrainConfig.rank_weight):
+completeness fractions that differ less, or accuracies within 5 % of a standard deviation of
+the log, are ties within the labels' noise."""
+
+
+def rank_loss(scores: torch.Tensor, targets: torch.Tensor, file_id: torch.Tensor) -> torch.Tensor:
+    """RankNet's logistic loss, mean over the ordered pairs (i, j) of one file with
+    targets[i] > targets[j] + RANK_MARGIN of softplus(scores[j] - scores[i]); 0 without such
+    pairs. Pairs of different files are left out: Spearman is scored per file."""
+    higher = (targets[:, None] > targets[None, :] + RANK_MARGIN) & (file_id[:, None] == file_id[None, :])
+    if not bool(higher.any()):
+        return scores.sum() * 0
+    return F.softplus(scores[None, :] - scores[:, None])[higher].mean()
+
+
+def _rank_losses(outputs: torch.Tensor, targets: torch.Tensor, file_id: torch.Tensor, phase: Phase,
+                 accuracy_points: torch.Tensor) -> torch.Tensor:
+    """:func:`rank_loss` of each output the phase trains: accuracy on its labelled points,
+    and completeness in phase 2."""
+    column = TARGETS.index("accuracy")
+    loss = rank_loss(outputs[accuracy_points, column], targets[accuracy_points, column],
+                     file_id[accuracy_points])
+    if phase.target == "completeness":
+        column = TARGETS.index("completeness")
+        loss = loss + rank_loss(outputs[:, column], targets[:, column], file_id)
+    return loss
 
 
 def _rotate_yaw(features: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
@@ -281,6 +316,8 @@ def train(config: TrainConfig, resume: bool = True, command: str = "") -> dict:
     """Run (or resume) both phases; writes the weights and the model card into config.out."""
     if config.completeness_loss not in ("bce", "l1"):
         raise ValueError(f"completeness_loss must be bce or l1, got {config.completeness_loss!r}")
+    if not (np.isfinite(config.rank_weight) and config.rank_weight >= 0):
+        raise ValueError(f"rank_weight must be finite and >= 0, got {config.rank_weight!r}")
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     device = resolve_device(config.device)
@@ -348,7 +385,8 @@ def train(config: TrainConfig, resume: bool = True, command: str = "") -> dict:
             if 0 < config.max_points_per_epoch < len(points):
                 epoch_points = points[rng.choice(len(points), config.max_points_per_epoch,
                                                  replace=False)]
-            batches = _batches(train_table.counts, epoch_points, config.batch_size, rng)
+            batches = _batches(train_table.counts, epoch_points, config.batch_size, rng,
+                               train_table.file_id if config.rank_weight else None)
             net.train()
             total, seen = 0.0, 0
             for step, batch in enumerate(tqdm(batches, desc=f"{phase.name} epoch {epoch + 1}/"
@@ -363,6 +401,10 @@ def train(config: TrainConfig, resume: bool = True, command: str = "") -> dict:
                     outputs = net(features.to(device), valid.to(device))
                 loss = _loss(outputs.float(), train_targets[batch].to(device), phase,
                              accuracy_points[batch].to(device), config.completeness_loss)
+                if config.rank_weight:
+                    loss = loss + config.rank_weight * _rank_losses(
+                        outputs.float(), train_targets[batch].to(device),
+                        train_table.file_id[batch].to(device), phase, accuracy_points[batch].to(device))
                 if config.monotone_weight and phase.target == "completeness":
                     fewer = fewer_views(valid, generator)
                     with torch.autocast(device.split(":")[0], torch.bfloat16, enabled=bf16):
