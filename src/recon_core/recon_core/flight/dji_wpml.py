@@ -22,6 +22,7 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from recon_core.atomic_files import atomic_path
 from recon_core.flight.mission import MissionWaypoint
 
 KML_NS = "http://www.opengis.net/kml/2.2"
@@ -172,10 +173,9 @@ def write_dji_kmz(path: Path, waypoints: list[MissionWaypoint], speed_m_s: float
         raise ValueError(f"unknown DJI aircraft {aircraft!r}; expected one of {', '.join(DJI_AIRCRAFT)}")
     model = DJI_AIRCRAFT[aircraft]
     path = Path(path)
-    partial = path.with_suffix(".partial.kmz")
-    with zipfile.ZipFile(partial, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+    with atomic_path(path) as partial, \
+            zipfile.ZipFile(partial, "w", compression=zipfile.ZIP_DEFLATED) as archive:
         archive.writestr("wpmz/template.kml",
                          _document(waypoints, model, speed_m_s, takeoff_security_height_m, True))
         archive.writestr("wpmz/waylines.wpml",
                          _document(waypoints, model, speed_m_s, takeoff_security_height_m, False))
-    partial.rename(path)

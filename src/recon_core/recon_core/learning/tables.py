@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from recon_core.atomic_files import atomic_path
 from recon_core.geometry.camera import CameraModel, ViewSet
 from recon_core.geometry.visibility import Visibility
 from recon_core.prediction.features import FEATURE_VERSION, point_view_features
@@ -176,7 +177,6 @@ def build_table(dataset: Path, entries: list[dict], max_views: int,
     }
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
-        partial = cache.with_suffix(".partial")
-        torch.save(arrays, partial)
-        partial.replace(cache)
+        with atomic_path(cache) as partial:
+            torch.save(arrays, partial)
     return PointTable(**arrays, files=entries)

@@ -33,6 +33,7 @@ import torch.nn.functional as F
 import trimesh
 from tqdm import tqdm
 
+from recon_core.atomic_files import atomic_path
 from recon_core.geometry.views_io import load_views
 from recon_core.geometry.visibility import Visibility
 from recon_core.learning.tables import manifest_hash, read_manifest, read_sample_file
@@ -272,9 +273,8 @@ def pretrain_features(config: ImageTrainConfig, train_scenes: list[str], validat
               "final_train_loss": float(np.mean([h[0] for h in history[-50:]])) if history else None,
               "validation_top1_untrained": untrained, "validation_top1": trained,
               "correspondences_per_pair": config.pretrain_pixels, "key": key}
-    partial = path.with_name(path.name + ".partial")
-    torch.save({"state_dict": net.state_dict(), "record": record}, partial)
-    partial.replace(path)
+    with atomic_path(path) as partial:
+        torch.save({"state_dict": net.state_dict(), "record": record}, partial)
     return net, record
 
 
@@ -347,15 +347,14 @@ class BranchTable:
         return out, valid
 
     def save(self, path: Path) -> None:
-        partial = path.with_name(path.name + ".partial")
-        torch.save({"spatial_tokens": self.spatial_tokens, "spatial_logits": self.spatial_logits,
-                    "targets": self.targets, "file_id": self.file_id, "local": self.local,
-                    "level_tokens": [{"indptr": torch.from_numpy(t.indptr),
-                                      "tokens": torch.from_numpy(t.tokens)} for t in self.level_tokens],
-                    "tokens_of_file": self.tokens_of_file, "files": [e["file"] for e in self.files],
-                    "fewer_tokens": self.fewer_tokens, "fewer_logits": self.fewer_logits},
-                   partial)
-        partial.replace(path)
+        with atomic_path(path) as partial:
+            torch.save({"spatial_tokens": self.spatial_tokens, "spatial_logits": self.spatial_logits,
+                        "targets": self.targets, "file_id": self.file_id, "local": self.local,
+                        "level_tokens": [{"indptr": torch.from_numpy(t.indptr),
+                                          "tokens": torch.from_numpy(t.tokens)} for t in self.level_tokens],
+                        "tokens_of_file": self.tokens_of_file, "files": [e["file"] for e in self.files],
+                        "fewer_tokens": self.fewer_tokens, "fewer_logits": self.fewer_logits},
+                       partial)
 
     @classmethod
     def load(cls, path: Path, entries: list[dict]) -> BranchTable:

@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from recon_core.atomic_files import atomic_path
 from recon_core.geometry.camera import ViewSet
 from recon_core.geometry.visibility import Visibility
 from recon_core.prediction.features import (
@@ -208,9 +209,8 @@ def save_payload(path: Path, payload: dict) -> None:
     """Write a weights dict atomically, via a partial file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(path.name + ".partial")
-    torch.save(payload, partial)
-    partial.replace(path)
+    with atomic_path(path) as partial:
+        torch.save(payload, partial)
 
 
 def save_weights(path: Path, net: SpatialNet, scales: dict[str, TargetScale],

@@ -40,6 +40,7 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
+from recon_core.atomic_files import atomic_path, write_json_atomically
 from recon_core.geometry.camera import CameraModel, ViewSet
 from recon_core.geometry.sampling import SamplePoints, sample_surface
 from recon_core.geometry.views_io import load_views, save_views
@@ -349,15 +350,14 @@ def save_reconstruction(directory: Path, reconstruction: Reconstruction) -> None
     the marker that the stage is done."""
     (directory / "reconstruction.json").write_text(json.dumps(
         {"timings": reconstruction.timings, "stats": reconstruction.stats}, indent=1, default=float))
-    partial = directory / "reconstruction.partial.npz"
-    np.savez_compressed(partial, sparse_points=reconstruction.sparse_points,
-                        sparse_track_length=reconstruction.sparse_track_length,
-                        sparse_reprojection_error=reconstruction.sparse_reprojection_error,
-                        dense_points=reconstruction.dense_points,
-                        view_positions=reconstruction.views.positions,
-                        view_rotations=reconstruction.views.rotations,
-                        registered=reconstruction.registered)
-    partial.rename(directory / "reconstruction.npz")
+    with atomic_path(directory / "reconstruction.npz") as partial:
+        np.savez_compressed(partial, sparse_points=reconstruction.sparse_points,
+                            sparse_track_length=reconstruction.sparse_track_length,
+                            sparse_reprojection_error=reconstruction.sparse_reprojection_error,
+                            dense_points=reconstruction.dense_points,
+                            view_positions=reconstruction.views.positions,
+                            view_rotations=reconstruction.views.rotations,
+                            registered=reconstruction.registered)
 
 
 def load_reconstruction(directory: Path, camera: CameraModel) -> Reconstruction:
@@ -412,9 +412,8 @@ def save_depth(path: Path, depth: np.ndarray) -> None:
     100 m, a fraction of a pixel at these resolutions)."""
     near = np.isfinite(depth) & (depth <= np.finfo(np.float16).max)
     stored = np.where(near, depth, 0.0).astype(np.float16)
-    partial = path.with_suffix(".partial.npz")
-    np.savez_compressed(partial, depth=stored)
-    partial.rename(path)
+    with atomic_path(path) as partial:
+        np.savez_compressed(partial, depth=stored)
 
 
 def load_depth(path: Path) -> np.ndarray:
@@ -463,10 +462,9 @@ def label_flight(out: Path, scene_spec: SceneSpec, spec: TrajectorySpec, config:
         points = points.astype(np.float32).astype(float)
         accuracy = truth.accuracy_m.astype(np.float32)
         completeness = truth.completeness_m.astype(np.float32)
-        partial = truth_path.with_suffix(".partial.npz")
-        np.savez_compressed(partial, points=points.astype(np.float32), accuracy=accuracy,
-                            completeness=completeness)
-        partial.rename(truth_path)
+        with atomic_path(truth_path) as partial:
+            np.savez_compressed(partial, points=points.astype(np.float32), accuracy=accuracy,
+                                completeness=completeness)
         record_stage_time(flight, "evaluate", time.perf_counter() - started, evaluated_points=len(points))
     if not (flight / "quality.json").exists():
         write_quality(flight / "quality.json", accuracy, completeness, config.threshold_m,
@@ -559,19 +557,18 @@ def _write_samples(target: Path, proxy: trimesh.Trimesh, views: ViewSet, points:
     images = [str(p.relative_to(target.parents[1])) for p in image_files]
     depths = [str(depth_path(p).relative_to(target.parents[1])) for p in image_files]
     target.parent.mkdir(parents=True, exist_ok=True)
-    partial = target.with_suffix(".partial.npz")
-    np.savez_compressed(
-        partial, points=samples.positions, normals=samples.normals,
-        view_positions=views.positions, view_quaternions=views.quaternions,
-        camera=np.array([views.camera.width, views.camera.height, views.camera.fx, views.camera.fy,
-                         views.camera.cx, views.camera.cy]),
-        incidence_indptr=visibility.indptr, incidence_views=visibility.view_index,
-        accuracy_target=accuracy_target(samples.positions, points, accuracy),
-        completeness_target=completeness_target(samples.positions, truth_positions, completeness,
-                                                threshold=config.threshold_m),
-        smith=smith, visible_count=visibility.counts(), image_paths=np.array(images),
-        depth_paths=np.array(depths), threshold_m=np.float64(config.threshold_m), **preflight)
-    partial.rename(target)  # a sample file exists only when complete
+    with atomic_path(target) as partial:  # a sample file exists only when complete
+        np.savez_compressed(
+            partial, points=samples.positions, normals=samples.normals,
+            view_positions=views.positions, view_quaternions=views.quaternions,
+            camera=np.array([views.camera.width, views.camera.height, views.camera.fx,
+                             views.camera.fy, views.camera.cx, views.camera.cy]),
+            incidence_indptr=visibility.indptr, incidence_views=visibility.view_index,
+            accuracy_target=accuracy_target(samples.positions, points, accuracy),
+            completeness_target=completeness_target(samples.positions, truth_positions,
+                                                    completeness, threshold=config.threshold_m),
+            smith=smith, visible_count=visibility.counts(), image_paths=np.array(images),
+            depth_paths=np.array(depths), threshold_m=np.float64(config.threshold_m), **preflight)
 
 
 def _manifest_entry(out: Path, target: Path, scene: SceneSpec, level: str, spec: TrajectorySpec,
@@ -654,7 +651,7 @@ def generate(config: SimConfig, out: Path, workers: int = 1, ray_address: str | 
     out = Path(out)
     _check_format(out)
     (out / "logs").mkdir(parents=True, exist_ok=True)
-    _write_json_atomically(out / FORMAT_FILE, {"format_version": FORMAT_VERSION})
+    write_json_atomically(out / FORMAT_FILE, {"format_version": FORMAT_VERSION})
     handler = logging.FileHandler(out / "logs" / "generate.log")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     log.addHandler(handler)
@@ -673,15 +670,8 @@ def generate(config: SimConfig, out: Path, workers: int = 1, ray_address: str | 
                 "threshold_m": config.threshold_m, "reference_gsd_m": config.reference_gsd_m,
                 "versions": _versions(), "seconds": time.perf_counter() - started,
                 "samples": sorted(entries, key=lambda e: e["file"])}
-    _write_json_atomically(out / "manifest.json", manifest)
+    write_json_atomically(out / "manifest.json", manifest)
     return manifest
-
-
-def _write_json_atomically(path: Path, data: dict) -> None:
-    """Write through a partial file and a rename, so a kill leaves the old file or none."""
-    partial = path.with_suffix(".partial.json")
-    partial.write_text(json.dumps(data, indent=1))
-    partial.replace(path)
 
 
 def _check_format(out: Path) -> None:

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from recon_core.atomic_files import atomic_path, write_json_atomically, write_text_atomically
 from recon_core.errors import PlanningError, PlanningErrorCode
 from recon_core.geometry.camera import ViewSet
 from recon_core.geometry.sampling import sample_surface
@@ -334,17 +335,14 @@ def run_one(out: Path, config: PlannerEvalConfig, scene, proxy: trimesh.Trimesh,
         save_views(directory / "recorded.json", recorded_poses(flown, scene.name, name, config.sim),
                    kind="recorded", pose_noise=config.sim.pose_noise)
         # views.json marks the run as planned, so it is written whole, last.
-        partial_views = directory / "views.partial.json"
-        save_views(partial_views, flown, kind="true", planner=planner, predictor=predictor)
-        partial_views.replace(directory / "views.json")
+        with atomic_path(directory / "views.json") as partial:
+            save_views(partial, flown, kind="true", planner=planner, predictor=predictor)
     plan_stats = _with_flown_tour(json.loads((directory / "plan.json").read_text()), directory,
                                   config, planner, predictor, checker or SafetyChecker(scene.mesh))
     score = score_flight(directory, scene, truth_samples, config.sim, config.threshold)
     result = {"planner": planner, "predictor": predictor, "images": score.pop("images"),
               "registered_images": score.pop("registered_images"), **plan_stats, **score}
-    partial = result_path.with_suffix(".partial.json")
-    partial.write_text(json.dumps(result, indent=1))
-    partial.rename(result_path)
+    write_json_atomically(result_path, result)
     log.info("%s: %d images, F %.3f (P %.3f, R %.3f)", name, result["images"], result["f_score"],
              result["precision"], result["recall"])
     return result
@@ -398,9 +396,7 @@ def repeat_flight(out: Path, config: PlannerEvalConfig, scene, truth_samples: np
     score = score_flight(directory, scene, truth_samples, sim, config.threshold)
     result = {"repeat": repeat, **{key: score[key] for key in REPEAT_FIELDS},
               "georeferencing_offset_m": score["georeferencing"]["offset_norm_m"]}
-    partial = result_path.with_suffix(".partial.json")
-    partial.write_text(json.dumps(result, indent=1))
-    partial.rename(result_path)
+    write_json_atomically(result_path, result)
     log.info("%s, flight %d: F %.3f (P %.3f, R %.3f)", name, repeat, result["f_score"],
              result["precision"], result["recall"])
     return result
@@ -459,9 +455,7 @@ def check_settings(out: Path, config: PlannerEvalConfig) -> None:
         raise ValueError(f"{out} holds runs but no settings.json (made by an older version): "
                          "evaluate into another --out, or delete it to start over")
     out.mkdir(parents=True, exist_ok=True)
-    partial = path.with_suffix(".partial.json")
-    partial.write_text(json.dumps(settings, indent=1))
-    partial.replace(path)
+    write_json_atomically(path, settings)
 
 
 def evaluate_planners(config: PlannerEvalConfig, out: Path) -> dict:
@@ -496,12 +490,8 @@ def evaluate_planners(config: PlannerEvalConfig, out: Path) -> dict:
         for kind in ("completeness", "accuracy"):
             (out / f"{kind}_maps.png").unlink(missing_ok=True)
     # Each written whole, eval.json last: a report beside it is never older than it.
-    partial = out / "report.partial.md"
-    partial.write_text(report_markdown(report), encoding="utf-8")
-    partial.replace(out / "report.md")
-    partial = out / "eval.partial.json"
-    partial.write_text(json.dumps(report, indent=1))
-    partial.replace(out / "eval.json")
+    write_text_atomically(out / "report.md", report_markdown(report))
+    write_json_atomically(out / "eval.json", report)
     return report
 
 
