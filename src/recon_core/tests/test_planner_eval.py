@@ -172,9 +172,10 @@ def test_two_planners_flown_scored_and_resumed(tmp_path):
             precision = np.mean(truth["accuracy"] <= report["threshold_m"])
             recall = np.mean(truth["completeness"] <= report["threshold_m"])
         assert np.isclose(run["precision"], precision) and np.isclose(run["recall"], recall)
-        # The similarity fit ran and was kept (a fit that runs off becomes a translation).
+        # The similarity fit ran and was kept, or it ran off and a translation replaced it
+        # (the 20-view nadir plan's mostly flat dense cloud: labels.ALIGN_MAX_SCALE_ERROR).
         georeferencing = run["georeferencing"]
-        assert georeferencing["model"] == "similarity" and georeferencing["iterations"] > 0
+        assert georeferencing["model"] in ("similarity", "translation") and georeferencing["iterations"] > 0
         assert georeferencing["rms_after_m"] < georeferencing["rms_before_m"], georeferencing
         assert abs(georeferencing["scale_error"]) < 0.05, georeferencing
     assert report["runs"][0]["f_score"] > 0.1  # the Smith plan reconstructs the scene

@@ -140,3 +140,23 @@ def test_a_few_hundred_roof_points_are_aligned_by_a_translation_not_collapsed():
     assert np.abs(raised - aligned)[:, 2].max() < 0.01
     too_few = align_to_truth(cloud[:40], scene.mesh)  # under 50 points nothing is fitted
     assert too_few.model == "none" and np.array_equal(too_few.apply(cloud[:40]), cloud[:40])
+
+
+def test_a_mostly_flat_dense_cloud_whose_similarity_drifts_is_aligned_by_a_translation():
+    """2,000 points of the dense cloud of a 20-view nadir plan (320 x 240 images, 40 m up) over
+    the 60 m residential_0 scene: ground and two roof levels, 4 cm from the truth (median) as
+    reconstructed. The similarity fit slides and shrinks it (scale 0.91, 2 m along the ground
+    in the planner evaluation's flight), past any georeferencing error: the translation that
+    replaces it moves it by centimetres."""
+    from pathlib import Path
+
+    from recon_core.sim.dataset import SceneSpec, load_sim_scene
+    from recon_core.sim.labels import ALIGN_MAX_SCALE_ERROR, _point_to_plane_icp, align_to_truth
+
+    cloud = np.loadtxt(Path(__file__).parent / "data" / "flat_nadir_dense_cloud.xyz")
+    scene = load_sim_scene(SceneSpec("residential_0", "residential", seed=0, size_m=60.0))
+    drifted = _point_to_plane_icp(cloud, scene.mesh, 30, 2.5, 2, "similarity")
+    assert abs(drifted.scale - 1.0) > ALIGN_MAX_SCALE_ERROR, drifted  # what the guard is for
+    alignment = align_to_truth(cloud, scene.mesh)
+    assert alignment.model == "translation" and alignment.scale == 1.0
+    assert np.linalg.norm(alignment.offset_m) < 0.1, alignment

@@ -19,6 +19,7 @@ from recon_core.photogrammetry.reconstruct import (
     Reconstruction,
     ReconstructionConfig,
     detect_sky,
+    disparity_search,
     fuse_points,
     inside_extent,
     left_right_check,
@@ -266,6 +267,64 @@ def test_dense_depth_of_a_fronto_parallel_plane_is_unbiased(baseline):
     assert abs(np.mean(locked)) > 0.04  # the locking this test exists to catch
     assert abs(np.mean(refined)) < 0.01 and abs(np.median(refined)) < 0.01
     assert np.median(np.abs(refined)) < 0.03
+
+
+def _nadir_plane_pair(baseline_m: float):
+    """Two nadir views of textured ground 40 m below, ``baseline_m`` apart along the rows."""
+    camera = CameraModel.from_hfov(400, 300, 70.0)
+    ground = scenes.ground_plane((-80, -60, 80, 60), max_edge=8.0)
+    materials = np.full(len(ground.faces), scenes.GROUND, np.int8)
+    scene = scenes.SimScene("plane", "test", 0, ground, materials, [], scenes.DEFAULT_ORIGIN,
+                            (-80.0, -60.0, 80.0, 60.0))
+    renderer = Renderer(scene)
+    views = ViewSet(np.array([[0.0, 0.0, 40.0], [baseline_m, 0.0, 40.0]]),
+                    np.stack([gimbal_to_optical(0.0, -90.0)] * 2), camera)
+    images = []
+    for k in range(2):
+        rgb = renderer.render(views.positions[k], views.rotations[k], camera, np.random.default_rng(k)).image
+        images.append((cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), np.zeros(rgb.shape[:2], bool)))
+    return views, images
+
+
+def test_a_pair_whose_disparities_exceed_most_of_the_row_is_matched_where_it_overlaps():
+    """42 m apart at 40 m: every disparity is ~300 px of a 400 px row, so the images overlap
+    in a quarter of it. SGBM leaves the first minDisparity + numDisparities columns of a row
+    unmatched, so this pair was skipped; searched from 0 on the right image moved by the
+    range's start, its overlap is reconstructed, at the true depth."""
+    views, images = _nadir_plane_pair(42.0)
+    camera = views.camera
+    true_disparity = camera.fx * 42.0 / 40.0
+    assert true_disparity > 0.7 * camera.width
+    shared = np.column_stack([np.random.default_rng(0).uniform(17, 25, (100, 1)),
+                              np.random.default_rng(1).uniform(-10, 10, (100, 1)), np.zeros(100)])
+    points = stereo_pair(views, 0, 1, shared, *images, ReconstructionConfig())
+    overlap = (camera.width - true_disparity) / camera.width
+    print(f"overlap {overlap:.2f} of the image, matched {len(points) / (camera.width * camera.height):.2f}")
+    assert len(points) > 0.6 * overlap * camera.width * camera.height
+    assert np.median(np.abs(points[:, 2])) < 0.03  # the plane is z = 0
+    assert (points[:, 0] > 42.0 - 30.0).all() and (points[:, 0] < 30.0).all()  # seen by both views
+
+
+def test_a_disparity_search_wider_than_the_cap_keeps_the_tie_points_range():
+    config = ReconstructionConfig()
+    margin = config.disparity_margin_px
+    tie = np.linspace(100.0, 200.0, 50)
+    # within the cap: tie points and moved heights together, widened by the margin and 15 %
+    low, num = disparity_search(tie, np.array([60.0, 240.0]), config)
+    assert low == int(np.floor(np.percentile(np.r_[tie, 60, 240], 2) - margin - 0.15 * (
+        np.percentile(np.r_[tie, 60, 240], 98) - np.percentile(np.r_[tie, 60, 240], 2))))
+    assert num <= config.max_num_disparities and low + num >= 200
+    # moved heights reaching 1000 px: the tie range is kept whole, the rest of the cap goes
+    # mostly to the side that lacks more (here the high one)
+    lifted = np.r_[np.full(20, 90.0), np.full(40, 1000.0)]
+    low, num = disparity_search(tie, lifted, config)
+    assert num == config.max_num_disparities
+    tie_low = np.percentile(tie, 2) - margin - 0.15 * (np.percentile(tie, 98) - np.percentile(tie, 2))
+    tie_high = np.percentile(tie, 98) + margin + 0.15 * (np.percentile(tie, 98) - np.percentile(tie, 2))
+    assert low <= tie_low and low + num >= tie_high
+    assert (tie_low - low) < (low + num - tie_high)
+    # no tie points in range to keep: the union's start, capped
+    assert disparity_search(np.zeros(0), np.array([0.0, 900.0]), config)[1] == config.max_num_disparities
 
 
 def test_two_view_strays_do_not_set_the_dense_height_range():

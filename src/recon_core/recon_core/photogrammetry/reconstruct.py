@@ -900,11 +900,11 @@ def _dense(images: list[Path], model, index_of_id, views: ViewSet, registered_id
 def stereo_pair(views: ViewSet, i: int, j: int, shared: np.ndarray, left, right,
                 config: ReconstructionConfig, height_range: tuple[float, float] | None = None
                 ) -> np.ndarray:
-    """Rectify the pair with its refined relative pose, run SGBM in the range the shared tie
-    points (K, 3) span, together with those points moved to the low and high end of
-    ``height_range`` (what the scene can hold above and below them), refine the disparities
-    to sub-pixel, and return the valid pixels as map points. ``left`` and ``right`` are (grey
-    image, sky mask) of views i and j."""
+    """Rectify the pair with its refined relative pose, run SGBM in the range
+    :func:`disparity_search` sets from the shared tie points (K, 3) and those points moved to
+    the low and high end of ``height_range`` (what the scene can hold above and below them),
+    refine the disparities to sub-pixel, and return the valid pixels as map points. ``left``
+    and ``right`` are (grey image, sky mask) of views i and j."""
     cam = views.camera
     size = (cam.width, cam.height)
     k = _opencv_intrinsics(cam)
@@ -915,9 +915,15 @@ def stereo_pair(views: ViewSet, i: int, j: int, shared: np.ndarray, left, right,
     r1, r2, p1, p2, q, _, _ = cv2.stereoRectify(k, np.zeros(5), k, np.zeros(5), size, relative, translation,
                                                 flags=0, alpha=config.rectify_alpha)
     vertical = abs(p2[1, 3]) > abs(p2[0, 3])
-    # Disparity range from the shared tie points and the heights the scene holds, in rectified
-    # pixels; moved points behind or far outside view i say nothing about this pair.
+    axis = 1 if vertical else 0
+
+    def disparities(local: np.ndarray) -> np.ndarray:
+        """Rectified disparities of points in camera i's frame (OpenCV's P2 takes points in
+        rectified camera-1 coordinates)."""
+        return _project(p1, local @ r1.T)[:, axis] - _project(p2, local @ r1.T)[:, axis]
+
     local_i = (shared - views.positions[i]) @ rot_i
+    tie_disparities, lifted_disparities = disparities(local_i), np.zeros(0)
     if height_range is not None:
         lifted = np.concatenate([np.column_stack([shared[:, :2], np.full(len(shared), z)])
                                  for z in height_range])
@@ -925,23 +931,15 @@ def stereo_pair(views: ViewSet, i: int, j: int, shared: np.ndarray, left, right,
         with np.errstate(divide="ignore", invalid="ignore"):
             u = cam.fx * local[:, 0] / local[:, 2] + cam.cx
             v = cam.fy * local[:, 1] / local[:, 2] + cam.cy
+        # moved points behind or far outside view i say nothing about this pair
         seen = ((local[:, 2] > 1.0) & (np.abs(u - cam.cx) < 0.6 * cam.width)
                 & (np.abs(v - cam.cy) < 0.6 * cam.height))
+        lifted_disparities = disparities(local[seen])
         local_i = np.concatenate([local_i, local[seen]])
-    x_i = _project(p1, local_i @ r1.T)
-    x_j = _project(p2, local_i @ r1.T)  # OpenCV's P2 takes points in rectified camera-1 coordinates
-    axis = 1 if vertical else 0
-    disparity = x_i[:, axis] - x_j[:, axis]
-    low, high = np.percentile(disparity, [2, 98])
-    low -= config.disparity_margin_px + 0.15 * (high - low)
-    high += config.disparity_margin_px + 0.15 * (high - low)
-    min_disp = int(math.floor(low))
-    num_disp = int(min(config.max_num_disparities, 16 * math.ceil(max(high - min_disp, 16) / 16)))
+    min_disp, num_disp = disparity_search(tie_disparities, lifted_disparities, config)
     row_length = cam.height if vertical else cam.width
-    if max(abs(min_disp), abs(min_disp + num_disp), num_disp) > 0.7 * row_length:
-        # The views barely overlap once rectified, or the search is wider than the rows
-        # (SGBM then fails to allocate: seen on 320 x 240 images with negative disparities)
-        return np.zeros((0, 3))
+    if num_disp > 0.7 * row_length:
+        return np.zeros((0, 3))  # a search nearly as wide as the rows matches little but noise
 
     grey_i, sky_i = left
     grey_j, _ = right
@@ -955,8 +953,19 @@ def stereo_pair(views: ViewSet, i: int, j: int, shared: np.ndarray, left, right,
                     borderMode=cv2.BORDER_CONSTANT, borderValue=1) > 0
     if vertical:  # SGBM searches along rows: make the vertical epipolar lines rows
         rect_i, rect_j = np.ascontiguousarray(rect_i.T), np.ascontiguousarray(rect_j.T)
+        inside_rows = inside.T
+    else:
+        inside_rows = inside
+    # SGBM leaves the first minDisparity + numDisparities columns of a row unmatched (their
+    # candidates would fall off the right image), and a converging pair's disparities start
+    # far from 0 (flags=0 above). So the right image moves by min_disp, the search then
+    # starts at 0, and both are padded by its width: SGBM's unmatched border falls on the
+    # padding, in either matching direction (README, "Format 6").
+    shift, pad = min_disp, num_disp
+    rect_i = _pad_columns(rect_i, pad)
+    rect_j = _pad_columns(_shift_columns(rect_j, shift), pad)
     block = config.sgbm_block_size
-    sgbm = cv2.StereoSGBM_create(minDisparity=min_disp, numDisparities=num_disp, blockSize=block,
+    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num_disp, blockSize=block,
                                  P1=8 * block * block, P2=32 * block * block, disp12MaxDiff=-1,
                                  uniquenessRatio=config.sgbm_uniqueness_ratio,
                                  speckleWindowSize=config.sgbm_speckle_window,
@@ -964,11 +973,12 @@ def stereo_pair(views: ViewSet, i: int, j: int, shared: np.ndarray, left, right,
     disp = sgbm.compute(rect_i, rect_j).astype(np.float32) / 16.0
     if config.lr_max_diff_px >= 0:
         disp = left_right_check(disp, _right_disparity(sgbm, rect_i, rect_j), config.lr_max_diff_px,
-                                invalid=min_disp - 1.0)
+                                invalid=-1.0)
     if config.subpixel_window > 0:
-        matched = (disp > min_disp) & (disp < min_disp + num_disp - 1) & (inside.T if vertical else inside)
+        matched = (disp > 0) & (disp < num_disp - 1) & _pad_columns(inside_rows, pad)
         disp = refine_disparity(disp, rect_i, rect_j, matched, config.subpixel_window,
                                 config.subpixel_iterations)
+    disp = disp[:, pad:pad + inside_rows.shape[1]] + shift  # the images' own columns and disparities
     if vertical:
         disp = np.ascontiguousarray(disp.T)
     valid = (disp > min_disp) & (disp < min_disp + num_disp - 1) & inside & ~sky
@@ -982,6 +992,52 @@ def stereo_pair(views: ViewSet, i: int, j: int, shared: np.ndarray, left, right,
     keep = np.isfinite(points).all(axis=1) & (depth > 0.5 * shared_depth.min()) & (
         depth < 2.0 * shared_depth.max())
     return points[keep]
+
+
+def disparity_search(tie: np.ndarray, lifted: np.ndarray, config: ReconstructionConfig
+                     ) -> tuple[int, int]:
+    """(minDisparity, numDisparities) of a pair from the disparities of its shared tie points
+    and of those points moved to the scene's lowest and highest heights: their 2-98 %
+    range, widened by the margin and 15 %. A range wider than ``max_num_disparities`` is
+    cut around the tie points' own (widened alike), which it keeps whole where it can, and
+    the rest of the cap goes to each side in proportion to what it lacks. The tie points mark
+    where the pair's surfaces are; moved heights bound what they miss (roofs on a nadir
+    flight). On oblique pairs the moved points span far more than the cap (the
+    downtown_0 70 % oblique grid: 373 px needed in the median pair, 85 % of its pairs over
+    256), and a cut that kept the low end lost the nearest surfaces."""
+    def widened(values: np.ndarray) -> tuple[float, float]:
+        low, high = np.percentile(values, [2, 98])
+        spread = high - low
+        return (low - config.disparity_margin_px - 0.15 * spread,
+                high + config.disparity_margin_px + 0.15 * spread)
+
+    cap = config.max_num_disparities
+    low, high = widened(np.concatenate([tie, lifted]))
+    if high - low > cap and len(tie):
+        tie_low, tie_high = widened(tie)
+        lacks_low, lacks_high = max(0.0, tie_low - low), max(0.0, high - tie_high)
+        spare = max(0.0, cap - (tie_high - tie_low))
+        share = lacks_low / (lacks_low + lacks_high) if lacks_low + lacks_high > 0 else 0.5
+        low, high = tie_low - spare * share, tie_high + spare * (1.0 - share)
+    min_disp = int(math.floor(low))
+    return min_disp, int(min(cap, 16 * math.ceil(max(high - min_disp, 16) / 16)))
+
+
+def _shift_columns(image: np.ndarray, shift: int) -> np.ndarray:
+    """``image`` moved ``shift`` columns right (left when negative), zeros where it left."""
+    moved = np.zeros_like(image)
+    width = image.shape[1]
+    if abs(shift) < width:
+        if shift >= 0:
+            moved[:, shift:] = image[:, :width - shift]
+        else:
+            moved[:, :width + shift] = image[:, -shift:]
+    return moved
+
+
+def _pad_columns(image: np.ndarray, pad: int) -> np.ndarray:
+    """``pad`` zero columns on both sides."""
+    return np.pad(image, ((0, 0), (pad, pad)))
 
 
 def _right_disparity(sgbm, left: np.ndarray, right: np.ndarray) -> np.ndarray:

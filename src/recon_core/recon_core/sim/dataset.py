@@ -76,7 +76,7 @@ from recon_core.sim.seeds import stream
 from recon_core.sim.trajectories import TrajectorySpec, make_trajectory
 
 log = logging.getLogger("recon.sim")
-FORMAT_VERSION = 5
+FORMAT_VERSION = 6
 """2: clouds aligned to the truth before evaluation, true depth per image, pre-flight images
 and poses in every sample file, per-scene splits, thresholds from the resolution.
 3: reconstructions whose dense search range ignores two-view tie points
@@ -87,7 +87,11 @@ proxies change with it (the close partners' ties are also broken in a stable ord
 which changes some pairs of noise-free grids).
 5: a reconstruction is judged by its dense cloud only when that holds more points than its
 tie points inside the scene (Reconstruction.evaluated_points; before: whenever it held any);
-the labels and Inter proxies of flights whose dense stage fused fewer points change with it."""
+the labels and Inter proxies of flights whose dense stage fused fewer points change with it.
+6: the dense stage matches every stereo pair (photogrammetry.reconstruct.stereo_pair: the
+search starts at 0 on a shifted, padded right image, and a range wider than the cap keeps the
+tie points'); before, pairs whose disparities ran past 0.7 of the row were dropped (half of
+a 70 % oblique grid's). Labels and Inter proxies change with it (README, "Format 6")."""
 FORMAT_FILE = "format.json"
 """Written when a dataset is started, so an unfinished one is not finished by another chain."""
 

@@ -182,9 +182,12 @@ ALIGN_MAX_STEP_SCALE = 0.01
 """Largest scale change (and, in radians, rotation) of one Gauss-Newton step: a trust region.
 Scaling a flat cloud about its centroid leaves its point-to-plane residuals unchanged, so a
 cloud of a few hundred roof and ground points once took a step that shrank it to a point."""
-ALIGN_MAX_SCALE_ERROR = 0.15
-"""A similarity farther than this from scale 1 is no georeferencing error (GNSS-fitted
-flights are off by a few %): the fit has run off, and a translation replaces it."""
+ALIGN_MAX_SCALE_ERROR = 0.05
+"""A similarity farther than this from scale 1 is no georeferencing error: the fit has run
+off, and a translation replaces it. GNSS-fitted flights are off by well under 1 % (at most
+0.35 % over the 12 flights of format 5 checked on 2026-12-25), while the dense cloud of a
+20-view nadir plan over a 60 m scene, mostly ground and two roof levels, drifted to -11.5 %
+and 2 m along the ground (0.15 let that through; README, "Format 6")."""
 ALIGN_MAX_ROTATION_DEG = 5.0
 """Likewise for the rotation (GNSS-fitted flights are off by well under a degree)."""
 
