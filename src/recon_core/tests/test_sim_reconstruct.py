@@ -237,17 +237,13 @@ def test_disparity_refinement_recovers_a_fractional_shift():
         refine_disparity(start, left, right, valid, window=8)
 
 
-@pytest.mark.parametrize("baseline", [(17.0, 0.0), (0.0, 17.0)], ids=["along-rows", "along-columns"])
-def test_dense_depth_of_a_fronto_parallel_plane_is_unbiased(baseline):
-    """Two nadir views of textured ground 40 m below, 17 m apart: the true disparity is
-    121.39 px everywhere, and SGBM alone puts every pixel at 121 (pixel locking), ~6 cm too
-    deep. A half-pixel slip between the renderer's and OpenCV's pixel centres would show
-    up here as well."""
+def _nadir_plane_pair(baseline: tuple[float, float]):
+    """Two nadir views of textured ground 40 m below, ``baseline`` (x, y) apart, 400 x 300."""
     camera = CameraModel.from_hfov(400, 300, 70.0)
-    ground = scenes.ground_plane((-60, -60, 60, 60), max_edge=8.0)
+    ground = scenes.ground_plane((-80, -60, 80, 60), max_edge=8.0)
     materials = np.full(len(ground.faces), scenes.GROUND, np.int8)
     scene = scenes.SimScene("plane", "test", 0, ground, materials, [], scenes.DEFAULT_ORIGIN,
-                            (-60.0, -60.0, 60.0, 60.0))
+                            (-80.0, -60.0, 80.0, 60.0))
     renderer = Renderer(scene)
     views = ViewSet(np.array([[0.0, 0.0, 40.0], [baseline[0], baseline[1], 40.0]]),
                     np.stack([gimbal_to_optical(0.0, -90.0)] * 2), camera)
@@ -255,6 +251,17 @@ def test_dense_depth_of_a_fronto_parallel_plane_is_unbiased(baseline):
     for k in range(2):
         rgb = renderer.render(views.positions[k], views.rotations[k], camera, np.random.default_rng(k)).image
         images.append((cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), np.zeros(rgb.shape[:2], bool)))
+    return views, images
+
+
+@pytest.mark.parametrize("baseline", [(17.0, 0.0), (0.0, 17.0)], ids=["along-rows", "along-columns"])
+def test_dense_depth_of_a_fronto_parallel_plane_is_unbiased(baseline):
+    """Two nadir views of textured ground 40 m below, 17 m apart: the true disparity is
+    121.39 px everywhere, and SGBM alone puts every pixel at 121 (pixel locking), ~6 cm too
+    deep. A half-pixel slip between the renderer's and OpenCV's pixel centres would show
+    up here as well."""
+    views, images = _nadir_plane_pair(baseline)
+    camera = views.camera
     shared = np.column_stack([np.random.default_rng(0).uniform(-10, 10, (100, 2)), np.zeros(100)])
     errors = {}
     for window in (0, ReconstructionConfig().subpixel_window):
@@ -269,29 +276,12 @@ def test_dense_depth_of_a_fronto_parallel_plane_is_unbiased(baseline):
     assert np.median(np.abs(refined)) < 0.03
 
 
-def _nadir_plane_pair(baseline_m: float):
-    """Two nadir views of textured ground 40 m below, ``baseline_m`` apart along the rows."""
-    camera = CameraModel.from_hfov(400, 300, 70.0)
-    ground = scenes.ground_plane((-80, -60, 80, 60), max_edge=8.0)
-    materials = np.full(len(ground.faces), scenes.GROUND, np.int8)
-    scene = scenes.SimScene("plane", "test", 0, ground, materials, [], scenes.DEFAULT_ORIGIN,
-                            (-80.0, -60.0, 80.0, 60.0))
-    renderer = Renderer(scene)
-    views = ViewSet(np.array([[0.0, 0.0, 40.0], [baseline_m, 0.0, 40.0]]),
-                    np.stack([gimbal_to_optical(0.0, -90.0)] * 2), camera)
-    images = []
-    for k in range(2):
-        rgb = renderer.render(views.positions[k], views.rotations[k], camera, np.random.default_rng(k)).image
-        images.append((cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), np.zeros(rgb.shape[:2], bool)))
-    return views, images
-
-
 def test_a_pair_whose_disparities_exceed_most_of_the_row_is_matched_where_it_overlaps():
     """42 m apart at 40 m: every disparity is ~300 px of a 400 px row, so the images overlap
     in a quarter of it. SGBM leaves the first minDisparity + numDisparities columns of a row
     unmatched, so this pair was skipped; searched from 0 on the right image moved by the
     range's start, its overlap is reconstructed, at the true depth."""
-    views, images = _nadir_plane_pair(42.0)
+    views, images = _nadir_plane_pair((42.0, 0.0))
     camera = views.camera
     true_disparity = camera.fx * 42.0 / 40.0
     assert true_disparity > 0.7 * camera.width
