@@ -9,7 +9,7 @@ import recon_core
 PACKAGE = Path(recon_core.__file__).parent
 
 # Each layer may import itself, the shared leaves and the layers listed for it.
-LEAVES = {"errors", "metrics", "machine", "data", "bags"}
+LEAVES = {"errors", "metrics", "machine", "data", "bags", "atomic_files"}
 ALLOWED = {
     "geometry": set(),
     "photogrammetry": {"geometry"},
