@@ -342,24 +342,35 @@ def test_plan_predict_and_fly_every_photo_position(graph, planned):
     assert errors.max() < PHOTO_TOLERANCE_M, f"photo {errors.argmax()} is {errors.max():.2f} m off"
     heading, pitch = optical_to_gimbal(views.rotations)
     # The nose points along the heading of the viewpoint it flies to (the waypoint's yaw, set
-    # as the leg starts). A pose message and its attitude are one sample, so each is matched
-    # to a leg by where the vehicle was, not by when it arrived (on a loaded machine
-    # telemetry trails by seconds): on a leg's inside, more than 1 m from either end, its
-    # heading is the leg's end's. That catches an offset yaw; not a mirrored one (ENU/NED),
-    # as the legs between this grid's stations all head North (its views at one station,
-    # heading 0, 90, 180 and 270, are too short-lived for the 10 Hz telemetry to order them):
-    # a mirror is test_frames.py's to catch (MAVLink yaw 90 is a nose pointing East).
+    # as the leg starts). Each pose message is matched to a leg by where the vehicle was, not by
+    # when it arrived (on a loaded machine telemetry trails by seconds): on a leg's inside, more
+    # than 1 m from either end, its heading is the leg's end's. The bridge composes a pose from
+    # the latest POSITION and the latest ATTITUDE, two MAVLink streams that a loaded machine can
+    # put out of step, so a sample may still carry a heading of the station the leg leaves; most
+    # must carry the new one. That catches an offset yaw; not a mirrored one (ENU/NED), as the
+    # legs between this grid's stations all head North (its views at one station, heading 0,
+    # 90, 180 and 270, are too short-lived for the 10 Hz telemetry to order them): a mirror is
+    # test_frames.py's to catch (MAVLink yaw 90 is a nose pointing East).
+    def heading_error(measured, wanted):
+        return np.abs((measured - wanted + 180.0) % 360.0 - 180.0)
+
     where = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z] for m in poses])
-    checked = 0
+    checked = fresh = 0
     for leg, (start, end) in enumerate(zip(views.positions[:-1], views.positions[1:])):
         length = np.linalg.norm(end - start)
         along = (where - start) @ (end - start) / max(length, 1e-9)
         across = np.linalg.norm(where - start - along[:, None] * (end - start) / max(length, 1e-9), axis=1)
         inside = (across < 0.5) & (along > 1.0) & (along < length - 1.0)
-        off = np.abs((headings[inside] - heading[leg + 1] + 180.0) % 360.0 - 180.0)
-        assert np.all(off < 0.5), f"leg to viewpoint {leg + 1}: ~/pose heading {off.max():.1f} deg off"
+        on_leg = heading_error(headings[inside], heading[leg + 1]) < 0.5
+        left_station = heading[: leg + 1][np.linalg.norm(views.positions[: leg + 1] - start, axis=1) < 0.5]
+        stale = (heading_error(headings[inside, None], left_station[None, :]) < 0.5).any(axis=1)
+        assert np.all(on_leg | stale), (
+            f"leg to viewpoint {leg + 1}: ~/pose headings {np.unique(headings[inside][~(on_leg | stale)])}"
+            f" are neither its {heading[leg + 1]:.1f} nor one of the station it leaves")
         checked += int(inside.sum())
+        fresh += int(on_leg.sum())
     assert checked >= 5, f"only {checked} ~/pose messages on the legs between viewpoints"
+    assert fresh >= 0.8 * checked, f"only {fresh} of {checked} ~/pose messages carry their leg's heading"
     for photo, want_heading, want_pitch in zip(photos, heading, pitch, strict=True):
         assert photo["gimbal_pitch_deg"] == pytest.approx(want_pitch, abs=0.01)
         assert abs((photo["gimbal_yaw_deg"] - want_heading + 180) % 360 - 180) < 0.01
