@@ -338,6 +338,16 @@ def cmd_sim_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sim_repeat(args: argparse.Namespace) -> int:
+    from recon_core.sim.repeatability import agreement_report, format_agreement, repeat_flights
+
+    trajectories = [name for name in args.trajectories.split(",") if name]
+    repeat_flights(args.dataset, args.scene, trajectories, args.seed, args.out, args.workers)
+    print(format_agreement(agreement_report(args.dataset, args.out, args.scene, trajectories)))
+    print(f"written to {args.out / 'repeat.json'}")
+    return 0
+
+
 def cmd_sim_check(args: argparse.Namespace) -> int:
     from recon_core.sim.check import check, format_table
 
@@ -589,6 +599,19 @@ def build_parser() -> argparse.ArgumentParser:
         "check", help="verify a generated dataset (checksums, label ranges, labels react to coverage)")
     check_parser.add_argument("directory", type=Path)
     check_parser.set_defaults(run=cmd_sim_check)
+    repeat_parser = sim_commands.add_parser(
+        "repeat", help="fly some of a dataset's flights again with another seed and say how far "
+                       "its labels reproduce (the ceiling of any predictor's Spearman)")
+    repeat_parser.add_argument("dataset", type=Path, help="a dataset of recon sim generate")
+    repeat_parser.add_argument("--scene", required=True, help="one of the dataset's scenes")
+    repeat_parser.add_argument("--trajectories", required=True,
+                               help="comma-separated trajectory names of the dataset, e.g. nadir,orbit")
+    repeat_parser.add_argument("--seed", type=int, default=1,
+                               help="seed of the repeat (GNSS and image noise, textures); not the dataset's")
+    repeat_parser.add_argument("--workers", type=int, default=1, help="local worker processes")
+    repeat_parser.add_argument("--out", type=Path, required=True,
+                               help="folder of the repeat flights and repeat.json")
+    repeat_parser.set_defaults(run=cmd_sim_repeat)
     bag_parser = sim_commands.add_parser(
         "preflight-bag", help="render a scene's pre-flight into a rosbag2 bag of camera images and "
                               "poses (for proxy_builder source:=stream)")
