@@ -103,6 +103,22 @@ def _default_monotone() -> TrainConfig:
     return dataclasses.replace(_default(), out="out/train_default_monotone", monotone_weight=1.0)
 
 
+def _default_rank() -> TrainConfig:
+    """``default`` with the ranking loss within sample files (TrainConfig.rank_weight): in the
+    format-6 pre-screen (README, retraining) the one change that ranked the held-out scene
+    better than ``default`` by more than a seed moves it (+0.005 to +0.010)."""
+    return dataclasses.replace(_default(), out="out/train_default_rank", rank_weight=1.0)
+
+
+def _narrow() -> TrainConfig:
+    """``default`` at half its width (64, feed-forward 128): in the format-6 pre-screen it
+    ranked the held-out scene as well as ``default`` on both outputs (within what a seed
+    moves them), trains in half the time and predicts 2.3 times as fast on 2 cores (README,
+    retraining; the learned predictor's speed goal)."""
+    return dataclasses.replace(_default(), out="out/train_narrow",
+                               network=NetworkConfig(width=64, feedforward=128))
+
+
 def _long_monotone() -> TrainConfig:
     """``default_monotone`` on four times as many points (twice the epochs, each twice as
     long): the shipped run saw 0.6 passes of the training points and phase 1 was still
@@ -142,6 +158,7 @@ def _images_tiny():
 PRESETS: dict[str, Callable[[], object]] = {"tiny": _tiny, "tiny_monotone": _tiny_monotone,
                                             "default": _default,
                                             "default_monotone": _default_monotone,
+                                            "default_rank": _default_rank, "narrow": _narrow,
                                             "long_monotone": _long_monotone,
                                             "long_rank": _long_rank, "paper": _paper,
                                             "images_tiny": _images_tiny,
