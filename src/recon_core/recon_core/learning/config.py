@@ -106,7 +106,8 @@ def _default_monotone() -> TrainConfig:
 def _default_rank() -> TrainConfig:
     """``default`` with the ranking loss within sample files (TrainConfig.rank_weight): in the
     format-6 pre-screen (README, retraining) the one change that ranked the held-out scene
-    better than ``default`` by more than a seed moves it (+0.005 to +0.010)."""
+    better than ``default`` by more than a seed moves it (+0.005 to +0.010; 0.006 to 0.014
+    at half the width)."""
     return dataclasses.replace(_default(), out="out/train_default_rank", rank_weight=1.0)
 
 
@@ -117,6 +118,12 @@ def _narrow() -> TrainConfig:
     retraining; the learned predictor's speed goal)."""
     return dataclasses.replace(_default(), out="out/train_narrow",
                                network=NetworkConfig(width=64, feedforward=128))
+
+
+def _narrow_rank() -> TrainConfig:
+    """``narrow`` with the ranking loss: the pre-screen's gain from that loss held at both
+    widths (README, retraining)."""
+    return dataclasses.replace(_narrow(), out="out/train_narrow_rank", rank_weight=1.0)
 
 
 def _long_monotone() -> TrainConfig:
@@ -159,6 +166,7 @@ PRESETS: dict[str, Callable[[], object]] = {"tiny": _tiny, "tiny_monotone": _tin
                                             "default": _default,
                                             "default_monotone": _default_monotone,
                                             "default_rank": _default_rank, "narrow": _narrow,
+                                            "narrow_rank": _narrow_rank,
                                             "long_monotone": _long_monotone,
                                             "long_rank": _long_rank, "paper": _paper,
                                             "images_tiny": _images_tiny,
