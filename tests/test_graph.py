@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import yaml
 from mavlink_relay import MavlinkRelay
-from ros_helpers import DEN_HAAG, REPO
+from ros_helpers import DEN_HAAG, REPO, wait_for
 
 from recon_core.flight.mavlink_client import MissionClient, free_udp_port, from_mavsdk_item
 from recon_core.flight.mission import (
@@ -408,9 +408,14 @@ def test_exported_plan_reads_back_as_the_uploaded_mission(graph, planned):
     assert "not started" in result.message
     exported = graph["out"] / "mission" / "mission.plan"
     imported = MissionClient("udpin://127.0.0.1:1").import_qgc_plan(exported)  # MAVSDK's importer
-    on_vehicle = [from_mavsdk_item(item) for item in graph["fleet"].vehicle.mission_items]
-    assert len(on_vehicle) > 3 * len(viewpoints_from_msg(plan.viewpoints))
-    assert mission_differences(on_vehicle, imported) == []
+    # The simulated vehicle takes its copy in MAVSDK's incoming-mission callback, which a
+    # loaded machine can run after the upload's acknowledgement reached the bridge.
+    def on_vehicle():
+        return [from_mavsdk_item(item) for item in graph["fleet"].vehicle.mission_items]
+
+    wait_for(lambda: mission_differences(on_vehicle(), imported) == [], 5.0,
+             lambda: f"the vehicle's mission: {mission_differences(on_vehicle(), imported)[:3]}")
+    assert len(on_vehicle()) > 3 * len(viewpoints_from_msg(plan.viewpoints))
 
     # The vehicle also holds the configured fence, the same polygon as the plan's geoFence,
     # and the altitude band's top above home as its ceiling.

@@ -65,7 +65,10 @@ def test_an_unusable_proxy_refuses_missions_until_a_usable_one_arrives(isolated_
         first = upload_only(views)
         # OK is also the field's default: the vehicle's mission is what says it was uploaded.
         assert first.error_code == ExecuteMission.Result.OK, bridge.output()
-        assert first.message.startswith("uploaded 3 viewpoints") and waypoints_held() == 3, first.message
+        assert first.message.startswith("uploaded 3 viewpoints"), first.message
+        # The simulated vehicle takes its copy in MAVSDK's incoming-mission callback, which a
+        # loaded machine can run after the upload's acknowledgement reached the bridge.
+        wait_for(lambda: waypoints_held() == 3, 5.0, "the three-view mission on the vehicle", bridge)
 
         broken = fill_mesh(ProxyMesh(), ground)
         broken.vertices[0] = float("nan")
