@@ -373,7 +373,7 @@ def test_plan_predict_and_fly_every_photo_position(graph, planned):
     assert fresh >= 0.8 * checked, f"only {fresh} of {checked} ~/pose messages carry their leg's heading"
     for photo, want_heading, want_pitch in zip(photos, heading, pitch, strict=True):
         assert photo["gimbal_pitch_deg"] == pytest.approx(want_pitch, abs=0.01)
-        assert abs((photo["gimbal_yaw_deg"] - want_heading + 180) % 360 - 180) < 0.01
+        assert heading_error(photo["gimbal_yaw_deg"], want_heading) < 0.01
 
 
 def test_a_resumed_sortie_flies_only_the_photos_not_taken(graph, planned):

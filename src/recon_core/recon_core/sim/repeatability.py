@@ -28,18 +28,17 @@ from recon_core.sim.dataset import config_from_json, generate
 from recon_core.sim.labels import accuracy_target, completeness_target
 
 
+def _link_or_copy(source: str, destination: str) -> None:
+    """A hard link (a copy across file systems); a file already there is kept."""
+    if not os.path.exists(destination):
+        try:
+            os.link(source, destination)
+        except OSError:
+            shutil.copy2(source, destination)
+
+
 def _link_tree(source: Path, target: Path) -> None:
-    """``source`` into ``target`` as hard links (copies across file systems); kept files stay."""
-    for path in source.rglob("*"):
-        destination = target / path.relative_to(source)
-        if path.is_dir():
-            destination.mkdir(parents=True, exist_ok=True)
-        elif not destination.exists():
-            destination.parent.mkdir(parents=True, exist_ok=True)
-            try:
-                os.link(path, destination)
-            except OSError:
-                shutil.copy2(path, destination)
+    shutil.copytree(source, target, copy_function=_link_or_copy, dirs_exist_ok=True)
 
 
 def repeat_config(dataset: Path, scene: str, trajectories: list[str], seed: int):
