@@ -273,6 +273,31 @@ def test_the_engine_serves_use_images_with_preflight_images(tmp_path, preflight)
     np.testing.assert_allclose(again.values, values)
 
 
+def test_learned_images_answers_zero_below_the_views_the_chain_reconstructs(tmp_path, preflight):
+    """A spatial network with min_views 3 floors learned_images too; the same network with 0
+    answers those points from the branch (so the zeros are the floor's, not the network's)."""
+    scene, views, images, _, samples = preflight
+    payload = torch.load(SHIPPED_WEIGHTS, weights_only=True)
+    floored_spatial = tmp_path / "floored.pt"
+    torch.save(payload | {"network": payload["network"] | {"min_views": 3}}, floored_spatial)
+    flight = views.subset(np.arange(0, len(views), 2))
+    answers = {}
+    for name, spatial in (("network", SHIPPED_WEIGHTS), ("floored", floored_spatial)):
+        weights = tmp_path / f"{name}_images.pt"
+        torch.manual_seed(0)  # the same feature network in both
+        ib.save_image_weights(weights, spatial, ib.ImageFeatureNet(), _random_branch(1),
+                              {"preflight_max_range": 250.0})
+        engine = PredictionEngine(scene.mesh, samples, options=PredictorOptions(
+            weights=str(spatial), image_weights=str(weights)))
+        engine.set_preflight(ib.PreflightImages(views, images))
+        answers[name] = engine.predict("learned_images", None, None, flight)
+    counts = answers["network"].visible_views
+    few, enough = (counts > 0) & (counts < 3), counts >= 3
+    assert few.any() and enough.any()
+    assert np.all(answers["network"].values[few] > 0) and np.all(answers["floored"].values[few] == 0)
+    np.testing.assert_allclose(answers["floored"].values[enough], answers["network"].values[enough])
+
+
 def test_a_planner_evaluates_learned_images_incrementally(tmp_path, preflight):
     from recon_core.errors import PlanningError
     from recon_core.planning.evaluation import Pose

@@ -111,7 +111,8 @@ def test_weights_round_trip_and_bad_files(tmp_path):
     for change, message in ((dict(max_views=0), "max_views must be >= 1"),
                             (dict(heads=network["width"] + 1), "not a multiple of heads"),
                             (dict(num_features=NUM_FEATURES + 1), "but this code computes"),
-                            (dict(dropout=1.5), "outside")):
+                            (dict(dropout=1.5), "outside"),
+                            (dict(min_views=-1), "min_views -1 is negative")):
         torch.save(payload | {"network": network | change}, tmp_path / "bad_network.pt")
         with pytest.raises(learned.LearnedModelError, match=message):
             learned.load_weights(tmp_path / "bad_network.pt")
@@ -201,6 +202,42 @@ def test_learned_errors_are_codes(served, tmp_path):
     with pytest.raises(PredictionError) as error:
         predictor.predict(points, samples.normals, views, visibility)
     assert error.value.code == Code.INVALID_REQUEST
+
+
+def test_points_seen_by_fewer_views_than_the_chain_reconstructs_are_answered_zero(served, tmp_path):
+    """min_views 3 (the default) answers 0 below it and the network elsewhere; with 0 the
+    network answers every point (accuracy R: exp of the output, never 0 by itself)."""
+    from recon_core.photogrammetry.reconstruct import ReconstructionConfig
+
+    # Two stereo pairs must agree on a dense point, and two pairs take three images.
+    assert learned.MIN_RECONSTRUCTED_VIEWS == ReconstructionConfig().min_pairs_per_point + 1
+    path, mesh, samples, views = served
+    views = views.subset(np.arange(6))  # the fixture's views without their repeats
+    visibility = compute_visibility(samples.positions, samples.normals, views, RayCaster(mesh))
+    counts = visibility.counts()
+    few, enough = (counts > 0) & (counts < 3), counts >= 3
+    assert few.any() and enough.any()
+    payload = torch.load(path, weights_only=True)
+    assert payload["network"]["min_views"] == learned.MIN_RECONSTRUCTED_VIEWS
+    unfloored = tmp_path / "unfloored.pt"
+    torch.save(payload | {"network": payload["network"] | {"min_views": 0}}, unfloored)
+    answers = {name: make_predictor("learned", PredictorOptions(weights=str(weights), target="accuracy"))
+               .predict(samples.positions, samples.normals, views, visibility)
+               for name, weights in (("floored", path), ("network", unfloored))}
+    assert np.all(answers["floored"][few] == 0) and np.all(answers["network"][few] > 0)
+    np.testing.assert_array_equal(answers["floored"][enough], answers["network"][enough])
+    older = payload | {"network": {k: v for k, v in payload["network"].items() if k != "min_views"}}
+    torch.save(older, tmp_path / "older.pt")  # written before the field existed
+    assert learned.load_weights(tmp_path / "older.pt").net.config.min_views == 0
+
+
+def test_validation_ranks_few_view_points_below_every_other_as_the_predictors_answer():
+    logits = np.array([-4.0, 2.0, -9.0, 0.5, 3.0])  # normalised outputs: any sign
+    counts = np.array([5, 2, 3, 0, 1])
+    floored = learned.floored_logits(logits, counts, 3)
+    np.testing.assert_array_equal(floored[[0, 2]], logits[[0, 2]])
+    assert floored[1] == floored[3] == floored[4] < logits[[0, 2]].min()
+    np.testing.assert_array_equal(learned.floored_logits(logits, counts, 0), logits)
 
 
 def test_the_shipped_model_loads_and_rewards_more_and_better_spread_views():

@@ -29,6 +29,7 @@ from recon_core.prediction.image_branch import (
 from recon_core.prediction.learned import (
     TARGETS,
     cast_for_precision,
+    floor_few_views,
     load_weights,
     predict_points,
     resolve_device,
@@ -86,7 +87,8 @@ def evaluate_predictor(dataset: Path, weights: Path | None = None, split: str = 
             labelled = np.isfinite(truth)
             if labelled.sum() < 3 or target == "accuracy" and entry["level"] not in accuracy_levels:
                 continue
-            predicted = model.scales[target].decode(outputs[:, column])
+            predicted = floor_few_views(model.scales[target].decode(outputs[:, column]),
+                                        sample.visibility.counts(), net.config.min_views)
             pairs[target][0].append(predicted[labelled])
             pairs[target][1].append(truth[labelled])
             with_images = images.completeness(entry, sample) \
@@ -242,8 +244,9 @@ def _hexbins(path: Path, pairs: dict) -> None:
         if predicted:
             x, y = np.concatenate(predicted), np.concatenate(truth)
             log = target == "accuracy"
-            axis.hexbin(np.log10(x) if log else x, np.log10(y) if log else y, gridsize=40,
-                        bins="log", mincnt=1)
+            shown = (x > 0) & (y > 0) if log else np.ones(len(x), dtype=bool)  # R 0: floored
+            axis.hexbin(np.log10(x[shown]) if log else x, np.log10(y[shown]) if log else y,
+                        gridsize=40, bins="log", mincnt=1)
             unit = "log10 R (1/m)" if log else "fraction"
             axis.set(xlabel=f"predicted {target} ({unit})", ylabel=f"true {target} ({unit})",
                      title=f"{target}: rho {spearman(x, y):.3f} over {len(x)} points")

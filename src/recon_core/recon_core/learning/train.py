@@ -35,6 +35,7 @@ from recon_core.prediction.learned import (
     SpatialNet,
     TargetScale,
     bf16_is_fast,
+    floored_logits,
     resolve_device,
     save_payload,
     save_weights,
@@ -218,9 +219,10 @@ def rises_with_fewer_views(net: SpatialNet, table: PointTable, outputs: np.ndarr
     return float(np.mean(fewer[points, column] > outputs[points, column] + 0.05)) if len(points) else 0.0
 
 
-def validation_scores(outputs: np.ndarray, table: PointTable, phase: Phase) -> dict:
-    """Mean over the validation files of the phase's levels: Spearman of the phase's output,
-    and of the Smith-free visible count, against the true target."""
+def validation_scores(outputs: np.ndarray, table: PointTable, phase: Phase, min_views: int) -> dict:
+    """Mean over the validation files of the phase's levels: Spearman of the phase's output
+    (floored below ``min_views`` views, as the predictors answer), and of the Smith-free
+    visible count, against the true target."""
     column = TARGETS.index(phase.target)
     truth = (table.accuracy if phase.target == "accuracy" else table.completeness).numpy()
     counts = table.counts.numpy().astype(float)
@@ -229,7 +231,8 @@ def validation_scores(outputs: np.ndarray, table: PointTable, phase: Phase) -> d
         if entry["level"] not in phase.levels:
             continue
         points = table.file_points(index).numpy()
-        learned.append(spearman(outputs[points, column], truth[points]))
+        learned.append(spearman(floored_logits(outputs[points, column], counts[points], min_views),
+                                truth[points]))
         visible.append(spearman(counts[points], truth[points]))
     return {"val_spearman": float(np.nanmean(learned)) if learned else float("nan"),
             "val_visible_count_spearman": float(np.nanmean(visible)) if visible else float("nan")}
@@ -421,10 +424,11 @@ def train(config: TrainConfig, resume: bool = True, command: str = "") -> dict:
             val_points, _ = _phase_points(val_table, phase, config)
             val_loss = float(_loss(torch.from_numpy(outputs[val_points]), val_targets[val_points],
                                    phase, val_accuracy_points[val_points], config.completeness_loss))
-            scores = validation_scores(outputs, val_table, phase)
+            min_views = config.network.min_views
+            scores = validation_scores(outputs, val_table, phase, min_views)
             # Phase 2 trains the accuracy output on, and the epoch kept ships both outputs.
             scores["val_accuracy_spearman"] = scores["val_spearman"] if phase.target == "accuracy" \
-                else validation_scores(outputs, val_table, _phases(config)[0])["val_spearman"]
+                else validation_scores(outputs, val_table, _phases(config)[0], min_views)["val_spearman"]
             scores["val_rises_with_fewer_views"] = rises_with_fewer_views(
                 net, val_table, outputs, val_points.numpy(), device, bf16, config.seed) \
                 if phase.target == "completeness" else float("nan")

@@ -40,7 +40,7 @@ from recon_core.learning.tables import manifest_hash, read_manifest, read_sample
 from recon_core.machine import describe_machine
 from recon_core.metrics import spearman
 from recon_core.prediction import image_branch as ib
-from recon_core.prediction.learned import load_weights, resolve_device, save_payload
+from recon_core.prediction.learned import floored_logits, load_weights, resolve_device, save_payload
 from recon_core.prediction.models import SHIPPED_WEIGHTS
 
 WEIGHTS = "learned_images.pt"
@@ -329,6 +329,8 @@ class BranchTable:
     fewer_tokens: torch.Tensor
     fewer_logits: torch.Tensor
     """The spatial token and logit from a random half of each point's views (one kept)."""
+    view_counts: torch.Tensor
+    """Views of the flight that see each point (what the answers are floored by)."""
 
     def batch(self, points: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """Padded pre-flight tokens (B, K, TOKEN_DIM) and mask (B, K) of table points."""
@@ -353,7 +355,8 @@ class BranchTable:
                         "level_tokens": [{"indptr": torch.from_numpy(t.indptr),
                                           "tokens": torch.from_numpy(t.tokens)} for t in self.level_tokens],
                         "tokens_of_file": self.tokens_of_file, "files": [e["file"] for e in self.files],
-                        "fewer_tokens": self.fewer_tokens, "fewer_logits": self.fewer_logits},
+                        "fewer_tokens": self.fewer_tokens, "fewer_logits": self.fewer_logits,
+                        "view_counts": self.view_counts},
                        partial)
 
     @classmethod
@@ -365,7 +368,7 @@ class BranchTable:
                    [ib.PreflightTokens(t["indptr"].numpy(), t["tokens"].numpy())
                     for t in stored["level_tokens"]],
                    list(stored["tokens_of_file"]), [by_file[f] for f in stored["files"]],
-                   stored["fewer_tokens"], stored["fewer_logits"])
+                   stored["fewer_tokens"], stored["fewer_logits"], stored["view_counts"])
 
 
 def _table_key(config: ImageTrainConfig, entries: list[dict], spatial_path: Path,
@@ -373,7 +376,7 @@ def _table_key(config: ImageTrainConfig, entries: list[dict], spatial_path: Path
     digest = hashlib.sha256()
     digest.update(json.dumps([sorted(e["sha256"] for e in entries), config.max_points_per_file,
                               config.branch.max_views, config.preflight_max_range, seed,
-                              ib.TOKEN_DIM, ib.DISTINCTIVENESS_CELLS, "fewer views"]).encode())
+                              ib.TOKEN_DIM, ib.DISTINCTIVENESS_CELLS, "fewer views", "view counts"]).encode())
     digest.update(Path(spatial_path).read_bytes())
     for scene in sorted({e["scene"] for e in entries}):  # re-rendered images or new proxies
         files = sorted((Path(config.dataset) / "scenes" / scene).glob("proxy_*.ply"))
@@ -407,7 +410,7 @@ def build_branch_table(config: ImageTrainConfig, entries: list[dict], spatial, f
     halving = np.random.default_rng([seed, 1])  # its own stream: the points drawn stay the same
     maps_cache: dict = {}
     parts = {"tokens": [], "logits": [], "targets": [], "file": [], "local": [],
-             "fewer_tokens": [], "fewer_logits": []}
+             "fewer_tokens": [], "fewer_logits": [], "view_counts": []}
     level_tokens, level_keys, tokens_of_file, files = [], [], [], []
     for entry in tqdm(sorted(entries, key=lambda e: (e["scene"], e["level"])), desc=desc, leave=False):
         sample = read_sample_file(Path(config.dataset), entry)
@@ -432,6 +435,7 @@ def build_branch_table(config: ImageTrainConfig, entries: list[dict], spatial, f
         parts["tokens"].append(torch.from_numpy(tokens).half())
         parts["logits"].append(torch.from_numpy(outputs[:, 1]))
         parts["targets"].append(torch.from_numpy(sample.completeness[labelled].astype(np.float32)))
+        parts["view_counts"].append(torch.from_numpy(visibility.counts()))
         parts["file"].append(torch.full((len(labelled),), len(files), dtype=torch.long))
         parts["local"].append(torch.from_numpy(labelled))
         tokens_of_file.append(len(level_tokens) - 1)
@@ -439,7 +443,8 @@ def build_branch_table(config: ImageTrainConfig, entries: list[dict], spatial, f
     return BranchTable(torch.cat(parts["tokens"]), torch.cat(parts["logits"]),
                        torch.cat(parts["targets"]), torch.cat(parts["file"]),
                        torch.cat(parts["local"]), level_tokens, tokens_of_file, files,
-                       torch.cat(parts["fewer_tokens"]), torch.cat(parts["fewer_logits"]))
+                       torch.cat(parts["fewer_tokens"]), torch.cat(parts["fewer_logits"]),
+                       torch.cat(parts["view_counts"]))
 
 
 def half_the_views(visibility: Visibility, rng: np.random.Generator) -> Visibility:
@@ -465,13 +470,16 @@ def _predict_branch(branch: ib.ImageBranch, table: BranchTable, device: str,
     return out
 
 
-def _file_spearman(values: np.ndarray, table: BranchTable) -> dict[str, float]:
-    """Mean Spearman over the table's files, of ``values`` and of the spatial logits."""
+def _file_spearman(values: np.ndarray, table: BranchTable, min_views: int) -> dict[str, float]:
+    """Mean Spearman over the table's files, of ``values`` and of the spatial logits (both
+    floored below ``min_views`` views, as the predictors answer)."""
     learned, images = [], []
     for f in range(len(table.files)):
         rows = (table.file_id == f).numpy()
-        learned.append(spearman(table.spatial_logits.numpy()[rows], table.targets.numpy()[rows]))
-        images.append(spearman(values[rows], table.targets.numpy()[rows]))
+        counts, truth = table.view_counts.numpy()[rows], table.targets.numpy()[rows]
+        learned.append(spearman(floored_logits(table.spatial_logits.numpy()[rows], counts, min_views),
+                                truth))
+        images.append(spearman(floored_logits(values[rows], counts, min_views), truth))
     return {"val_spearman_learned": float(np.nanmean(learned)),
             "val_spearman_learned_images": float(np.nanmean(images))}
 
@@ -532,7 +540,8 @@ def train_images(config: ImageTrainConfig, resume: bool = True, command: str = "
         started -= earlier_s  # the record's time counts the epochs of the earlier runs too
         tqdm.write(f"image branch: resuming after epoch {first_epoch} ({checkpoint})")
     stage2_started = time.perf_counter() - earlier_s
-    baseline = _file_spearman(val_table.spatial_logits.numpy(), val_table)
+    min_views = spatial.net.config.min_views
+    baseline = _file_spearman(val_table.spatial_logits.numpy(), val_table, min_views)
     for epoch in range(first_epoch, config.epochs):
         rng = np.random.default_rng([config.seed, epoch])
         branch.train()
@@ -556,7 +565,7 @@ def train_images(config: ImageTrainConfig, resume: bool = True, command: str = "
             total += float(loss.detach()) * len(points)
             seen += len(points)
         val_logits = _predict_branch(branch, val_table, device)
-        scores = _file_spearman(val_logits, val_table)
+        scores = _file_spearman(val_logits, val_table, min_views)
         rise = _predict_branch(branch, val_table, device, fewer=True) - val_logits
         scores["val_rises_with_fewer_views"] = float(np.mean(rise > 0.05))
         scores["val_mean_rise_with_fewer_views"] = float(np.mean(np.maximum(rise, 0.0)))

@@ -234,8 +234,8 @@ class IncrementalEvaluator:
     @staticmethod
     def _unseen_zero(values, visibility: Visibility) -> np.ndarray:
         """A point no view of the plan sees is not reconstructed, whatever a network's output
-        for zero views is (the learned ones give about 0.002): 0, incrementally and from
-        scratch alike."""
+        for zero views is (weights without NetworkConfig.min_views give about 0.002): 0,
+        incrementally and from scratch alike."""
         values = np.asarray(values, dtype=np.float64).copy()
         values[visibility.counts() == 0] = 0.0
         return values

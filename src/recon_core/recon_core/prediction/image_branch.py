@@ -401,14 +401,15 @@ def predict_with_images(model: LearnedImagesModel, points: np.ndarray, normals: 
     """Completeness in [0, 1] of each point for the planned ``views`` (``visibility``), with
     the pre-flight images (their recorded poses and feature maps) seen through ``caster``'s
     proxy. ``cache``: keeps the points' pre-flight tokens for the next call."""
-    from recon_core.prediction.learned import predict_points
+    from recon_core.prediction.learned import floor_few_views, predict_points
 
     outputs, spatial_tokens = predict_points(model.spatial.net, points, normals, views, visibility,
                                              batch_size, device, with_tokens=True)
     tokens = (cache or TokenCache()).tokens(model, points, normals, preflight_views, preflight_maps,
                                             caster)
     logits = branch_logits(model.branch, outputs[:, 1], spatial_tokens, tokens, batch_size, device)
-    return 1.0 / (1.0 + np.exp(-logits.astype(np.float64)))
+    return floor_few_views(1.0 / (1.0 + np.exp(-logits.astype(np.float64))), visibility.counts(),
+                           model.spatial.net.config.min_views)
 
 
 class TokenCache:

@@ -49,6 +49,32 @@ TARGETS = ("accuracy", "completeness")
 phase-2 completeness fraction in [0, 1]."""
 
 
+MIN_RECONSTRUCTED_VIEWS = 3
+"""Fewest views of a point that the simulation lab's reconstruction chain can reconstruct: it
+keeps a dense point only where two stereo pairs agree (ReconstructionConfig.min_pairs_per_point
+= 2), and two pairs take three images. In the format-6 labels (downtown_0/1, residential_0)
+points with 0, 1 and 2 visible views have a mean completeness of 0.003, 0.012 and 0.044 (what
+they have comes from the proxy's visibility differing from the true scene's), 3 views 0.264."""
+
+
+def floor_few_views(values: np.ndarray, counts: np.ndarray, min_views: int,
+                    floor: float = 0.0) -> np.ndarray:
+    """``values`` with ``floor`` where a point has fewer than ``min_views`` views. A network
+    answers such points with small values that all differ, while their labels tie at 0; the
+    tie is exact knowledge of the chain, and ranking them among each other only adds noise
+    (README, learned predictor, says what it adds)."""
+    values = np.array(values, dtype=np.float64)
+    values[np.asarray(counts) < min_views] = floor
+    return values
+
+
+def floored_logits(logits: np.ndarray, counts: np.ndarray, min_views: int) -> np.ndarray:
+    """Network outputs as validation ranks them, like the predictors answer: points with
+    fewer than ``min_views`` views tie below every other (floor_few_views in the outputs' scale)."""
+    floor = float(np.min(logits)) - 1.0 if len(logits) else 0.0
+    return floor_few_views(logits, counts, min_views, floor)
+
+
 class LearnedModelError(ValueError):
     """A weights file that cannot be used: missing, unreadable, or for other features."""
 
@@ -73,6 +99,9 @@ class NetworkConfig:
     """Add an embedding of log(1 + views) to the token. Attention averages over the views, so
     without it the network cannot tell 3 views from 30 alike ones, which is what completeness
     follows most (a deviation from the paper; README, learned predictor)."""
+    min_views: int = MIN_RECONSTRUCTED_VIEWS
+    """Points seen by fewer views are answered 0 (floor_few_views) instead of by the network;
+    0 answers every point from the network (weights written before this field existed)."""
 
 
 @dataclass
@@ -267,7 +296,8 @@ def model_from_payload(payload: dict, path: Path, device: str = "cpu") -> Learne
         raise LearnedModelError(f"{path} has weights format {payload.get('format_version')}; "
                                 f"this code reads format {WEIGHTS_FORMAT_VERSION}")
     try:
-        config = NetworkConfig(**payload["network"])
+        # Files from before NetworkConfig.min_views answered every point from the network.
+        config = NetworkConfig(**{"min_views": 0, **payload["network"]})
         scales = {name: TargetScale(**payload["target_scales"][name]) for name in TARGETS}
         check_network(config, scales, payload.get("feature_names"))
         net = SpatialNet(config)
@@ -290,6 +320,8 @@ def check_network(config: NetworkConfig, scales: dict[str, TargetScale], feature
                          f"computes {list(FEATURE_NAMES)}")
     if min(config.width, config.heads, config.feedforward, config.max_views) < 1:
         raise ValueError("width, heads, feedforward and max_views must be >= 1")
+    if config.min_views < 0:
+        raise ValueError(f"min_views {config.min_views} is negative")
     if config.width % config.heads:
         raise ValueError(f"width {config.width} is not a multiple of heads {config.heads}")
     if not 0.0 <= config.dropout < 1.0:

@@ -191,7 +191,7 @@ class LearnedPredictor:
         self.training = model.training
         self.trained_max_range = model.training.get("max_range_m")
         """Visibility range (m) of the dataset it was trained on (None: not recorded)."""
-        self._predict_points = learned.predict_points
+        self._predict_points, self._floor_few_views = learned.predict_points, learned.floor_few_views
 
     def predict(self, points, normals, views, visibility):
         points = np.asarray(points, dtype=np.float64)
@@ -203,7 +203,8 @@ class LearnedPredictor:
         self._threads.apply()
         outputs = self._predict_points(self.net, points, normals, views, visibility,
                                        self.batch_size, self.device)
-        return self.scale.decode(outputs[:, self.output])
+        return self._floor_few_views(self.scale.decode(outputs[:, self.output]), visibility.counts(),
+                                     self.net.config.min_views)
 
 
 class _TorchThreads:
