@@ -351,3 +351,27 @@ def test_a_feature_table_is_the_same_whatever_the_order_of_its_entries(trained, 
         own = np.asarray(cached.file_id) == [e["file"] for e in cached.files].index(entry["file"])
         np.testing.assert_array_equal(np.asarray(cached.completeness)[own],
                                       read_sample_file(dataset, entry).completeness.astype(np.float32))
+
+
+def test_skipping_floored_points_trains_only_points_the_predictors_answer_from_the_network():
+    import torch
+
+    from recon_core.learning.config import TrainConfig
+    from recon_core.learning.tables import PointTable
+    from recon_core.learning.train import _phase_points, _phases
+    from recon_core.prediction.features import NUM_FEATURES
+
+    counts = torch.tensor([0, 1, 2, 3, 5, 4])
+    indptr = torch.cat([torch.zeros(1, dtype=torch.int64), torch.cumsum(counts, 0)])
+    nan = float("nan")
+    table = PointTable(torch.zeros(int(counts.sum()), NUM_FEATURES, dtype=torch.float16), indptr,
+                       torch.tensor([nan, 1.0, 1.0, 1.0, nan, 1.0]), torch.rand(6),
+                       torch.zeros(6, dtype=torch.int64), [{"level": "fine"}])
+    for skip, trained, with_accuracy in ((False, [0, 1, 2, 3, 4, 5], [1, 2, 3, 5]),
+                                         (True, [3, 4, 5], [3, 5])):
+        config = TrainConfig(skip_floored_points=skip)
+        accuracy_phase, completeness_phase = _phases(config)
+        points, accuracy_points = _phase_points(table, completeness_phase, config)
+        assert points.tolist() == trained
+        assert torch.nonzero(accuracy_points).ravel().tolist() == with_accuracy
+        assert _phase_points(table, accuracy_phase, config)[0].tolist() == with_accuracy

@@ -55,6 +55,9 @@ class TrainConfig:
     between files (an easy scene's higher rates), which no ranking within a file needs. With
     it, batches group points of one file within each band of view counts, so that a batch
     holds such pairs; 0 = off (and the batches as before)."""
+    skip_floored_points: bool = False
+    """Leave points seen by fewer than ``network.min_views`` views out of training (their
+    loss and the epochs' draws): the predictors answer them 0 whatever the network says."""
     yaw_augmentation: bool = True
     """Rotate each point's tangent features by a random yaw: an exact rotation of the scene
     (prediction.features), so the network learns that North is arbitrary."""

@@ -262,10 +262,13 @@ def _loss(outputs: torch.Tensor, targets: torch.Tensor, phase: Phase,
 
 def _phase_points(table: PointTable, phase: Phase, config: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """Points a phase trains on, and which of them carry the accuracy loss."""
-    accuracy_points = _level_mask(table, config.phase1_levels) & torch.isfinite(table.accuracy)
+    trained = torch.ones(len(table), dtype=torch.bool)
+    if config.skip_floored_points:
+        trained = table.counts >= config.network.min_views
+    accuracy_points = _level_mask(table, config.phase1_levels) & torch.isfinite(table.accuracy) & trained
     if phase.target == "accuracy":
         return torch.nonzero(accuracy_points).ravel(), accuracy_points
-    return torch.nonzero(_level_mask(table, phase.levels)).ravel(), accuracy_points
+    return torch.nonzero(_level_mask(table, phase.levels) & trained).ravel(), accuracy_points
 
 
 def _resumable_part(config: TrainConfig, manifest: dict) -> dict:
