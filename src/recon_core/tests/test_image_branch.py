@@ -295,7 +295,8 @@ def test_learned_images_answers_zero_below_the_views_the_chain_reconstructs(tmp_
     few, enough = (counts > 0) & (counts < 3), counts >= 3
     assert few.any() and enough.any()
     assert np.all(answers["network"].values[few] > 0) and np.all(answers["floored"].values[few] == 0)
-    np.testing.assert_allclose(answers["floored"].values[enough], answers["network"].values[enough])
+    np.testing.assert_allclose(answers["floored"].values[enough], answers["network"].values[enough],
+                               rtol=1e-5)
 
 
 def test_a_planner_evaluates_learned_images_incrementally(tmp_path, preflight):

@@ -225,7 +225,7 @@ def test_points_seen_by_fewer_views_than_the_chain_reconstructs_are_answered_zer
                .predict(samples.positions, samples.normals, views, visibility)
                for name, weights in (("floored", path), ("network", unfloored))}
     assert np.all(answers["floored"][few] == 0) and np.all(answers["network"][few] > 0)
-    np.testing.assert_array_equal(answers["floored"][enough], answers["network"][enough])
+    np.testing.assert_allclose(answers["floored"][enough], answers["network"][enough], rtol=1e-5)
     older = payload | {"network": {k: v for k, v in payload["network"].items() if k != "min_views"}}
     torch.save(older, tmp_path / "older.pt")  # written before the field existed
     assert learned.load_weights(tmp_path / "older.pt").net.config.min_views == 0

@@ -401,15 +401,20 @@ def predict_with_images(model: LearnedImagesModel, points: np.ndarray, normals: 
     """Completeness in [0, 1] of each point for the planned ``views`` (``visibility``), with
     the pre-flight images (their recorded poses and feature maps) seen through ``caster``'s
     proxy. ``cache``: keeps the points' pre-flight tokens for the next call."""
-    from recon_core.prediction.learned import floor_few_views, predict_points
+    from recon_core.prediction.learned import answered_points, predict_points
 
-    outputs, spatial_tokens = predict_points(model.spatial.net, points, normals, views, visibility,
-                                             batch_size, device, with_tokens=True)
+    completeness = np.zeros(len(points))  # the floor of points with too few views
+    answered = answered_points(visibility, model.spatial.net.config.min_views)
+    if not len(answered):
+        return completeness
+    points, normals = points[answered], normals[answered]
+    outputs, spatial_tokens = predict_points(model.spatial.net, points, normals, views,
+                                             visibility.rows(answered), batch_size, device, with_tokens=True)
     tokens = (cache or TokenCache()).tokens(model, points, normals, preflight_views, preflight_maps,
                                             caster)
     logits = branch_logits(model.branch, outputs[:, 1], spatial_tokens, tokens, batch_size, device)
-    return floor_few_views(1.0 / (1.0 + np.exp(-logits.astype(np.float64))), visibility.counts(),
-                           model.spatial.net.config.min_views)
+    completeness[answered] = 1.0 / (1.0 + np.exp(-logits.astype(np.float64)))
+    return completeness
 
 
 class TokenCache:

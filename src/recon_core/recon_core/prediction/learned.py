@@ -68,6 +68,12 @@ def floor_few_views(values: np.ndarray, counts: np.ndarray, min_views: int,
     return values
 
 
+def answered_points(visibility: Visibility, min_views: int) -> np.ndarray:
+    """Indices of the points the network answers: those with at least ``min_views`` views
+    (the others are floored, so a predictor need not run the network on them)."""
+    return np.nonzero(visibility.counts() >= min_views)[0]
+
+
 def floored_logits(logits: np.ndarray, counts: np.ndarray, min_views: int) -> np.ndarray:
     """Network outputs as validation ranks them, like the predictors answer: points with
     fewer than ``min_views`` views tie below every other (floor_few_views in the outputs' scale)."""

@@ -191,7 +191,7 @@ class LearnedPredictor:
         self.training = model.training
         self.trained_max_range = model.training.get("max_range_m")
         """Visibility range (m) of the dataset it was trained on (None: not recorded)."""
-        self._predict_points, self._floor_few_views = learned.predict_points, learned.floor_few_views
+        self._learned = learned
 
     def predict(self, points, normals, views, visibility):
         points = np.asarray(points, dtype=np.float64)
@@ -201,10 +201,13 @@ class LearnedPredictor:
             raise PredictionError(PredictionErrorCode.INVALID_REQUEST,
                                   "points, normals and views must be finite (NaN or inf given)")
         self._threads.apply()
-        outputs = self._predict_points(self.net, points, normals, views, visibility,
-                                       self.batch_size, self.device)
-        return self._floor_few_views(self.scale.decode(outputs[:, self.output]), visibility.counts(),
-                                     self.net.config.min_views)
+        values = np.zeros(len(points))  # the floor of points with too few views
+        answered = self._learned.answered_points(visibility, self.net.config.min_views)
+        if len(answered):
+            outputs = self._learned.predict_points(self.net, points[answered], normals[answered], views,
+                                                   visibility.rows(answered), self.batch_size, self.device)
+            values[answered] = self.scale.decode(outputs[:, self.output])
+        return values
 
 
 class _TorchThreads:
