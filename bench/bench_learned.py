@@ -1,7 +1,8 @@
-"""Throughput of the learned predictor's spatial network, paper-sized and as shipped (random
-weights: the cost does not depend on the values), next to the machine's matmul rate measured
-in the same run and the Smith heuristic on the same request; of `learned_images` with its
-pre-flight images; and of training steps (epochs/hour at the shipped run's epoch size).
+"""Throughput of the learned predictor's spatial network, paper-sized, as shipped and at the
+retraining candidates' smaller sizes (random weights: the cost does not depend on the
+values), next to the machine's matmul rate measured in the same run and the Smith heuristic
+on the same request; of `learned_images` with its pre-flight images; and of training steps
+(epochs/hour at the shipped run's epoch size).
 
     .venv/bin/python bench/bench_learned.py      # prints the results; run(results) adds them
 """
@@ -151,9 +152,12 @@ def run(results: dict) -> None:
     requests."""
     rng = np.random.default_rng(0)
     torch.manual_seed(0)
+    from recon_core.learning.config import PRESETS
     from recon_core.prediction.models import SHIPPED_WEIGHTS
 
-    configs = {"paper": learned.NetworkConfig()}
+    # The paper's size and the retraining candidates' narrower ones (README, retraining).
+    configs = {"paper": learned.NetworkConfig(), "narrow": PRESETS["narrow"]().network,
+               "fast_rank": PRESETS["fast_rank"]().network}
     if SHIPPED_WEIGHTS.is_file():
         configs["shipped"] = learned.load_weights(SHIPPED_WEIGHTS).net.config
     entry = {"threads": torch.get_num_threads(), "points": POINTS,
@@ -161,7 +165,8 @@ def run(results: dict) -> None:
              "matmul_gflops": {"fp32": _matmul_gflops(torch.float32),
                                "bf16": _matmul_gflops(torch.bfloat16)}}
     for name, config in configs.items():
-        entry[name] = {"width": config.width, "feedforward": config.feedforward}
+        entry[name] = {"width": config.width, "feedforward": config.feedforward,
+                       "views_encoder": config.views_encoder}
         for views_per_point in VIEW_COUNTS:
             entry[name][f"K{views_per_point}"] = _measure(config, views_per_point, rng)
     if "shipped" in configs:

@@ -1,5 +1,6 @@
 """The learned predictor's network, view cap, weights file and serving path."""
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -25,13 +26,15 @@ SCALES = {"accuracy": learned.TargetScale("log", 3.0, 1.0),
           "completeness": learned.TargetScale("identity", 0.5, 0.3)}
 
 
-def small_net(seed=0):
+def small_net(seed=0, config=SMALL):
     torch.manual_seed(seed)
-    return learned.SpatialNet(SMALL).eval()
+    return learned.SpatialNet(config).eval()
 
 
-def test_padding_and_view_order_do_not_change_the_output():
-    net = small_net()
+@pytest.mark.parametrize("views_encoder", [True, False])
+def test_padding_and_view_order_do_not_change_the_output(views_encoder):
+    net = small_net(config=dataclasses.replace(SMALL, views_encoder=views_encoder))
+    assert (net.views_encoder is not None) == views_encoder
     features = torch.randn(3, 5, NUM_FEATURES)
     valid = torch.tensor([[1, 1, 1, 1, 1], [1, 1, 0, 0, 0], [0, 0, 0, 0, 0]], dtype=torch.bool)
     with torch.no_grad():
@@ -92,6 +95,11 @@ def test_weights_round_trip_and_bad_files(tmp_path):
     features, valid = torch.randn(4, 6, NUM_FEATURES), torch.ones(4, 6, dtype=torch.bool)
     with torch.no_grad():
         torch.testing.assert_close(model.net(features, valid), net(features, valid))
+    lighter = small_net(config=dataclasses.replace(SMALL, views_encoder=False))
+    learned.save_weights(tmp_path / "lighter.pt", lighter, SCALES)
+    with torch.no_grad():
+        torch.testing.assert_close(learned.load_weights(tmp_path / "lighter.pt").net(features, valid),
+                                   lighter(features, valid))
     assert model.scales["accuracy"] == SCALES["accuracy"] and model.training == {"note": "test"}
 
     with pytest.raises(learned.LearnedModelError, match="does not exist"):

@@ -129,6 +129,15 @@ def _narrow_rank() -> TrainConfig:
     return dataclasses.replace(_narrow(), out="out/train_narrow_rank", rank_weight=1.0)
 
 
+def _fast_rank() -> TrainConfig:
+    """``narrow_rank`` without the views encoder (NetworkConfig.views_encoder): the token
+    attends to the per-view MLP outputs directly. In the format-6 pre-screen it ranked
+    completeness as ``narrow_rank`` did (within what a seed moves) and accuracy 0.025 lower,
+    and it predicts about 3 times as fast as ``narrow`` (README, retraining)."""
+    return dataclasses.replace(_narrow_rank(), out="out/train_fast_rank",
+                               network=NetworkConfig(width=64, feedforward=128, views_encoder=False))
+
+
 def _long_monotone() -> TrainConfig:
     """``default_monotone`` on four times as many points (twice the epochs, each twice as
     long): the shipped run saw 0.6 passes of the training points and phase 1 was still
@@ -169,7 +178,7 @@ PRESETS: dict[str, Callable[[], object]] = {"tiny": _tiny, "tiny_monotone": _tin
                                             "default": _default,
                                             "default_monotone": _default_monotone,
                                             "default_rank": _default_rank, "narrow": _narrow,
-                                            "narrow_rank": _narrow_rank,
+                                            "narrow_rank": _narrow_rank, "fast_rank": _fast_rank,
                                             "long_monotone": _long_monotone,
                                             "long_rank": _long_rank, "paper": _paper,
                                             "images_tiny": _images_tiny,

@@ -105,6 +105,9 @@ class NetworkConfig:
     """Add an embedding of log(1 + views) to the token. Attention averages over the views, so
     without it the network cannot tell 3 views from 30 alike ones, which is what completeness
     follows most (a deviation from the paper; README, learned predictor)."""
+    views_encoder: bool = True
+    """The encoder over the point's views before the token's (the paper's); False lets the
+    token attend to the per-view MLP outputs directly, with no view-to-view attention."""
     min_views: int = MIN_RECONSTRUCTED_VIEWS
     """Points seen by fewer views are answered 0 (floor_few_views) instead of by the network;
     0 answers every point from the network (weights written before this field existed)."""
@@ -192,7 +195,8 @@ class SpatialNet(nn.Module):
         self.view_mlp = nn.Sequential(nn.Linear(config.num_features, w), nn.ReLU(),
                                       nn.Linear(w, w), nn.ReLU(), nn.Linear(w, w), nn.ReLU())
         layer = (w, config.heads, config.feedforward, config.dropout)
-        self.views_encoder, self.token_encoder = EncoderLayer(*layer), EncoderLayer(*layer)
+        self.views_encoder = EncoderLayer(*layer) if config.views_encoder else None
+        self.token_encoder = EncoderLayer(*layer)
         self.token = nn.Parameter(torch.randn(1, 1, w) * 0.02)
         self.count_embedding = nn.Linear(1, w) if config.view_count_input else None
         self.head = nn.Sequential(nn.Linear(w, w), nn.ReLU(), nn.Linear(w, num_outputs))
@@ -205,10 +209,11 @@ class SpatialNet(nn.Module):
         dtype = self.token.dtype
         x = ((features.float() - self.feature_mean) / self.feature_std).to(dtype)
         x = self.view_mlp(x) * valid[..., None].to(dtype)
-        # A point no view sees attends to one zero slot here; the token ignores it below.
-        keys = valid.clone()
-        keys[:, 0] |= ~valid.any(dim=1)
-        x = self.views_encoder(x, _key_bias(keys, dtype))
+        if self.views_encoder is not None:
+            # A point no view sees attends to one zero slot here; the token ignores it below.
+            keys = valid.clone()
+            keys[:, 0] |= ~valid.any(dim=1)
+            x = self.views_encoder(x, _key_bias(keys, dtype))
         token = self.token.expand(len(x), 1, -1)
         if self.count_embedding is not None:
             count = torch.log1p(valid.sum(dim=1, keepdim=True).to(dtype)) / np.log1p(self.config.max_views)
@@ -453,7 +458,7 @@ def spatial_flops_per_point(config: NetworkConfig, views: int) -> float:
     """Multiply-adds x 2 of one point with ``views`` views (for throughput in GFLOP/s)."""
     w, f, k = config.width, config.feedforward, views
     mlp = k * (config.num_features * w + 2 * w * w)
-    views_encoder = k * (4 * w * w + 2 * w * f + 2 * k * w)
+    views_encoder = k * (4 * w * w + 2 * w * f + 2 * k * w) if config.views_encoder else 0
     # Keys and values of every slot; the query, projection and feed-forward of the token alone.
     token_encoder = (k + 1) * 2 * w * w + 2 * w * w + 2 * w * f + 2 * (k + 1) * w
     return 2.0 * (mlp + views_encoder + token_encoder + w * w + w * len(TARGETS))
