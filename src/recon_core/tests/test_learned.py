@@ -120,7 +120,8 @@ def test_weights_round_trip_and_bad_files(tmp_path):
                             (dict(heads=network["width"] + 1), "not a multiple of heads"),
                             (dict(num_features=NUM_FEATURES + 1), "but this code computes"),
                             (dict(dropout=1.5), "outside"),
-                            (dict(min_views=-1), "min_views -1 is negative")):
+                            (dict(min_views=-1), "min_views -1 is outside"),
+                            (dict(min_views=network["max_views"] + 1), "is outside .0, max_views")):
         torch.save(payload | {"network": network | change}, tmp_path / "bad_network.pt")
         with pytest.raises(learned.LearnedModelError, match=message):
             learned.load_weights(tmp_path / "bad_network.pt")
@@ -234,9 +235,11 @@ def test_points_seen_by_fewer_views_than_the_chain_reconstructs_are_answered_zer
                for name, weights in (("floored", path), ("network", unfloored))}
     assert np.all(answers["floored"][few] == 0) and np.all(answers["network"][few] > 0)
     np.testing.assert_allclose(answers["floored"][enough], answers["network"][enough], rtol=1e-5)
-    older = payload | {"network": {k: v for k, v in payload["network"].items() if k != "min_views"}}
-    torch.save(older, tmp_path / "older.pt")  # written before the field existed
-    assert learned.load_weights(tmp_path / "older.pt").net.config.min_views == 0
+    older = payload | {"format_version": 2, "network": {
+        k: v for k, v in payload["network"].items() if k not in ("min_views", "views_encoder")}}
+    torch.save(older, tmp_path / "older.pt")  # written before the fields existed
+    config = learned.load_weights(tmp_path / "older.pt").net.config
+    assert config.min_views == 0 and config.views_encoder
 
 
 def test_validation_ranks_few_view_points_below_every_other_as_the_predictors_answer():
@@ -331,12 +334,18 @@ def test_a_named_training_preset_makes_the_shipped_models_settings():
     from recon_core.prediction.models import SHIPPED_WEIGHTS
 
     where_it_ran = ("out", "dataset", "threads", "device")
+    recorded = json.loads(learned.load_weights(SHIPPED_WEIGHTS).training["config"])
+    # Weights from before NetworkConfig.min_views answer every point from the network, and
+    # every preset now floors: the one setting a retrain changes on purpose (README, retraining).
+    floor_predates = "min_views" not in recorded.get("network", {})
 
     def settings(config):
-        data = dataclasses.asdict(config)
-        return {k: v for k, v in json.loads(json.dumps(data)).items() if k not in where_it_ran}
+        data = json.loads(json.dumps(dataclasses.asdict(config)))
+        if floor_predates:
+            data["network"].pop("min_views")
+        return {k: v for k, v in data.items() if k not in where_it_ran}
 
-    shipped = settings(config_from_dict(json.loads(learned.load_weights(SHIPPED_WEIGHTS).training["config"])))
+    shipped = settings(config_from_dict(recorded))
     matching = [name for name, make in PRESETS.items()
                 if isinstance(preset := make(), TrainConfig) and settings(preset) == shipped]
     assert matching, f"no preset has the shipped settings {shipped}"

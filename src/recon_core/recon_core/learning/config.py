@@ -132,8 +132,8 @@ def _narrow_rank() -> TrainConfig:
 def _fast_rank() -> TrainConfig:
     """``narrow_rank`` without the views encoder (NetworkConfig.views_encoder): the token
     attends to the per-view MLP outputs directly. In the format-6 pre-screen it ranked
-    completeness as ``narrow_rank`` did (within what a seed moves) and accuracy 0.025 lower,
-    and it predicts about 3 times as fast as ``narrow`` (README, retraining)."""
+    completeness as ``narrow_rank`` did (two seeds each) and accuracy 0.025-0.04 lower, and
+    it predicts about 3 times as fast as ``narrow`` (README, retraining)."""
     return dataclasses.replace(_narrow_rank(), out="out/train_fast_rank",
                                network=NetworkConfig(width=64, feedforward=128, views_encoder=False))
 

@@ -112,9 +112,10 @@ def evaluate_predictor(dataset: Path, weights: Path | None = None, split: str = 
 
 
 def _same_network(first, second) -> bool:
-    """Whether two spatial networks hold the same weights."""
+    """Whether two spatial networks hold the same weights and settings (min_views among them)."""
     a, b = first.state_dict(), second.state_dict()
-    return a.keys() == b.keys() and all(torch.equal(a[k].cpu(), b[k].cpu()) for k in a)
+    return first.config == second.config and a.keys() == b.keys() \
+        and all(torch.equal(a[k].cpu(), b[k].cpu()) for k in a)
 
 
 class ImageColumn:
@@ -249,7 +250,8 @@ def _hexbins(path: Path, pairs: dict) -> None:
                         gridsize=40, bins="log", mincnt=1)
             unit = "log10 R (1/m)" if log else "fraction"
             axis.set(xlabel=f"predicted {target} ({unit})", ylabel=f"true {target} ({unit})",
-                     title=f"{target}: rho {spearman(x, y):.3f} over {len(x)} points")
+                     title=f"{target}: rho {spearman(x, y):.3f} over {len(x)} points"
+                     + (f" ({int((~shown).sum())} at R 0 not drawn)" if (~shown).any() else ""))
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=100)

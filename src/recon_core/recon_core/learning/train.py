@@ -499,7 +499,9 @@ def write_model_card(path: Path, record: dict, history: list[dict]) -> None:
                           for name, row in last.items())
     net = config.network
     network = (f"width {net.width}, {net.heads} heads, feed-forward {net.feedforward}, "
-               f"dropout {net.dropout}, at most {net.max_views} views")
+               f"dropout {net.dropout}, at most {net.max_views} views, "
+               f"{'with' if net.views_encoder else 'without'} the views encoder, "
+               f"points under {net.min_views} views answered 0")
     timing = (f"{record['seconds'] / 60:.1f} min, {record['epochs']} epochs "
               f"({record['epochs_per_hour']:.1f} epochs/hour)")
     machine = (f"{record['machine']}, torch {record['torch']}, {record['device']}, "

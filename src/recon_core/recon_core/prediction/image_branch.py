@@ -407,9 +407,10 @@ def predict_with_images(model: LearnedImagesModel, points: np.ndarray, normals: 
     answered = answered_points(visibility, model.spatial.net.config.min_views)
     if not len(answered):
         return completeness
-    points, normals = points[answered], normals[answered]
-    outputs, spatial_tokens = predict_points(model.spatial.net, points, normals, views,
-                                             visibility.rows(answered), batch_size, device, with_tokens=True)
+    if len(answered) < len(points):
+        points, normals, visibility = points[answered], normals[answered], visibility.rows(answered)
+    outputs, spatial_tokens = predict_points(model.spatial.net, points, normals, views, visibility,
+                                             batch_size, device, with_tokens=True)
     tokens = (cache or TokenCache()).tokens(model, points, normals, preflight_views, preflight_maps,
                                             caster)
     logits = branch_logits(model.branch, outputs[:, 1], spatial_tokens, tokens, batch_size, device)

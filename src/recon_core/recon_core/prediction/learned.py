@@ -7,6 +7,10 @@ F.scaled_dot_product_attention and an additive padding mask: on the 2-core build
 ran 4 % faster in fp32 and 25 % faster with bf16 weights than nn.TransformerEncoderLayer with a
 key padding mask (paper-sized net, K = 30, batch 2048).
 
+NetworkConfig.views_encoder false drops the first encoder (the token attends to the per-view
+MLP outputs directly), and points seen by fewer than NetworkConfig.min_views views are
+answered 0 without the network (floor_few_views), both deviations measured in the README.
+
 A point sees a variable number of views; a batch pads them to its largest count and masks the
 padding. At most ``max_views`` (100, the paper's cap) views enter the network: a point seen by
 more keeps an evenly strided subset of its views in flight order (view_slots), which keeps the
@@ -42,8 +46,11 @@ from recon_core.prediction.features import (
 )
 
 WEIGHTS_FORMAT = "recon_core.learned"
-WEIGHTS_FORMAT_VERSION = 2
-"""2: the token takes the view-count embedding (NetworkConfig.view_count_input)."""
+WEIGHTS_FORMAT_VERSION = 3
+"""2: the token takes the view-count embedding (NetworkConfig.view_count_input). 3: the
+network records min_views and views_encoder; format-2 files load as they were trained, every
+point answered by the network (min_views 0) and with the views encoder."""
+READABLE_FORMAT_VERSIONS = (2, 3)
 TARGETS = ("accuracy", "completeness")
 """Outputs of the spatial network: phase-1 accuracy R (1/m, higher is better) and the
 phase-2 completeness fraction in [0, 1]."""
@@ -303,12 +310,13 @@ def spatial_payload(net: SpatialNet, scales: dict[str, TargetScale], training: d
 
 def model_from_payload(payload: dict, path: Path, device: str = "cpu") -> LearnedModel:
     """The spatial model of a checked payload (read_payload)."""
-    if payload.get("format_version") != WEIGHTS_FORMAT_VERSION:
-        raise LearnedModelError(f"{path} has weights format {payload.get('format_version')}; "
-                                f"this code reads format {WEIGHTS_FORMAT_VERSION}")
+    version = payload.get("format_version")
+    if version not in READABLE_FORMAT_VERSIONS:
+        raise LearnedModelError(f"{path} has weights format {version}; this code reads formats "
+                                f"{', '.join(map(str, READABLE_FORMAT_VERSIONS))}")
     try:
-        # Files from before NetworkConfig.min_views answered every point from the network.
-        config = NetworkConfig(**{"min_views": 0, **payload["network"]})
+        legacy = {"min_views": 0, "views_encoder": True} if version == 2 else {}
+        config = NetworkConfig(**{**legacy, **payload["network"]})
         scales = {name: TargetScale(**payload["target_scales"][name]) for name in TARGETS}
         check_network(config, scales, payload.get("feature_names"))
         net = SpatialNet(config)
@@ -331,8 +339,8 @@ def check_network(config: NetworkConfig, scales: dict[str, TargetScale], feature
                          f"computes {list(FEATURE_NAMES)}")
     if min(config.width, config.heads, config.feedforward, config.max_views) < 1:
         raise ValueError("width, heads, feedforward and max_views must be >= 1")
-    if config.min_views < 0:
-        raise ValueError(f"min_views {config.min_views} is negative")
+    if not 0 <= config.min_views <= config.max_views:
+        raise ValueError(f"min_views {config.min_views} is outside [0, max_views {config.max_views}]")
     if config.width % config.heads:
         raise ValueError(f"width {config.width} is not a multiple of heads {config.heads}")
     if not 0.0 <= config.dropout < 1.0:

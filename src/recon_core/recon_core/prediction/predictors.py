@@ -203,9 +203,11 @@ class LearnedPredictor:
         self._threads.apply()
         values = np.zeros(len(points))  # the floor of points with too few views
         answered = self._learned.answered_points(visibility, self.net.config.min_views)
+        if len(answered) < len(points):
+            points, normals, visibility = points[answered], normals[answered], visibility.rows(answered)
         if len(answered):
-            outputs = self._learned.predict_points(self.net, points[answered], normals[answered], views,
-                                                   visibility.rows(answered), self.batch_size, self.device)
+            outputs = self._learned.predict_points(self.net, points, normals, views, visibility,
+                                                   self.batch_size, self.device)
             values[answered] = self.scale.decode(outputs[:, self.output])
         return values
 
